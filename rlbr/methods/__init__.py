@@ -1,0 +1,27 @@
+"""Reward-redistribution methods, one module each behind the `Method` interface (base.py).
+
+| name      | module    | what SAC trains on                                   |
+|-----------|-----------|------------------------------------------------------|
+| oracle    | simple.py | the hidden step reward (upper reference)             |
+| sac       | simple.py | R(B) on the bag's last step, 0 elsewhere             |
+| uniform   | simple.py | R(B)/|B| on every step of the bag                    |
+| ircr      | ircr.py   | R(B) on every step, min-max normalised (RLBR's IRCR) |
+"""
+
+from __future__ import annotations
+
+from rlbr.errors import RlbrError
+from rlbr.methods.base import Method
+from rlbr.methods.ircr import IRCR
+from rlbr.methods.simple import BagEnd, Oracle, Uniform
+
+METHODS: dict[str, type[Method]] = {m.name: m for m in (Oracle, BagEnd, Uniform, IRCR)}
+
+
+def make_method(config, obs_dim: int, act_dim: int) -> Method:
+    if config.method not in METHODS:
+        raise RlbrError(f"unknown method {config.method!r} (choose from {', '.join(METHODS)})")
+    return METHODS[config.method](config, obs_dim, act_dim)
+
+
+__all__ = ["METHODS", "Method", "make_method"]

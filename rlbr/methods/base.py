@@ -1,0 +1,63 @@
+"""The interface every reward-redistribution method implements.
+
+The training loop only talks to a `Method`: it hands over newly closed bags and newly settled
+steps (`label`), lets the method train its reward model (`update`), and asks it to build, train
+and run the agent. The default agent is SAC on the buffer's `reward` column; methods that change
+the agent (HC, LIRPG, Shaping, RND) override the agent hooks instead of touching the loop.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import jax
+import numpy as np
+
+from rlbr.agents import sac
+from rlbr.buffer import BagTable, DeviceMirror, ReplayBuffer
+
+
+class Method:
+    name: ClassVar[str]
+    metric_names: ClassVar[tuple[str, ...]] = sac.METRIC_NAMES
+    """Columns of train.csv: the agent's metrics, then the reward model's."""
+
+    def __init__(self, config, obs_dim: int, act_dim: int):
+        self.config = config
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+
+    # --- rewards -------------------------------------------------------------------------
+    def label(self, buffer: ReplayBuffer, bags: BagTable, lo: int, hi: int) -> None:
+        """Write rewards for the bags that just closed and the steps that just settled
+        (absolute [lo, hi))."""
+
+    def update(self, buffer: ReplayBuffer, key: jax.Array, env_step: int) -> dict[str, float]:
+        """Train the reward model on the buffer's bags and refresh labels; returns metrics."""
+        return {}
+
+    def reward_affine(self) -> tuple[float, float]:
+        """(scale, shift) applied to the reward column when SAC samples it."""
+        return 1.0, 0.0
+
+    # --- agent ---------------------------------------------------------------------------
+    def create_agent(self, key: jax.Array):
+        return sac.SAC.create(key, self.obs_dim, self.act_dim, self.config.sac)
+
+    def update_agent(self, agent, mirror: DeviceMirror, buffer: ReplayBuffer, num_updates: int):
+        scale, shift = self.reward_affine()
+        return sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled, mirror.capacity,
+                          num_updates, reward_scale=scale, reward_shift=shift)
+
+    def act(self, agent, obs: np.ndarray, key: jax.Array) -> np.ndarray:
+        return np.asarray(sac.act(agent, obs, key))
+
+    def act_deterministic(self, agent, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(sac.act_deterministic(agent, obs))
+
+    # --- checkpointing -------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything the method needs to continue exactly (reward model, optimiser, counters)."""
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass

@@ -1,0 +1,86 @@
+"""The Reward Bag Transformer network (methods.md §3.1, with the fixes of §6.7 and §6.8).
+
+Token layout: each step t of a window gives two tokens, s_t then a_t (the paper's order; the
+authors' code puts a_t first). Both heads read the output of the a_t token, which has seen
+s_0..s_t and a_0..a_t: everything r(s_t, a_t) and s_{t+1} depend on. In the authors' layout the
+state head reads a token that has not seen s_t, so it must guess s_{t+1} without the current
+state; here the reward branch and the state head see the same, complete context.
+
+Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention alone keeps it
+away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
+needs it anyway. Real outputs therefore never depend on what the padded positions hold.
+"""
+
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+BIG_NEG = -1e9
+"""Finite logit for masked keys: a row with no real key (an all-padding window) stays finite."""
+
+
+class Block(nn.Module):
+    """Pre-LN GPT block: x += Drop(Attn(LN(x))); x += Drop(MLP(LN(x)))."""
+
+    width: int
+    heads: int
+    mlp_ratio: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x, mask, deterministic: bool):
+        attn = nn.MultiHeadDotProductAttention(num_heads=self.heads, dropout_rate=self.dropout,
+                                               deterministic=deterministic)
+        x = x + nn.Dropout(self.dropout, deterministic=deterministic)(attn(nn.LayerNorm()(x), mask=mask))
+        y = nn.Dense(self.mlp_ratio * self.width)(nn.LayerNorm()(x))
+        y = nn.Dense(self.width)(nn.relu(y))
+        return x + nn.Dropout(self.dropout, deterministic=deterministic)(y)
+
+
+class RewardBagTransformer(nn.Module):
+    """Per-step rewards r̂ (B, W) and next-state predictions ŝ (B, W, obs_dim) (None without the
+    state head) for windows of obs (B, W, obs_dim), action (B, W, act_dim), episode timestep
+    (B, W) and real-step mask (B, W).
+
+    bidirectional: r̂_t = Σ_l softmax_l(q_t·k_l / sqrt(d)) v_l over the real steps of the window
+    (the paper's layer and scale); otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).
+    """
+
+    obs_dim: int
+    width: int = 64
+    layers: int = 2
+    heads: int = 2
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    max_timestep: int = 1000
+    bidirectional: bool = True
+    state_head: bool = True
+
+    @nn.compact
+    def __call__(self, obs, action, timestep, mask, deterministic: bool = True):
+        batch, length = mask.shape
+        d = self.width
+        time = nn.Embed(self.max_timestep + 1, d)(jnp.clip(timestep, 0, self.max_timestep))
+        s, a = nn.Dense(d)(obs) + time, nn.Dense(d)(action) + time
+        x = jnp.stack([s, a], axis=2).reshape(batch, 2 * length, d)  # s_0, a_0, s_1, a_1, ...
+        x = nn.Dropout(self.dropout, deterministic=deterministic)(nn.LayerNorm()(x))
+        token_mask = jnp.repeat(mask, 2, axis=1)
+        causal = jnp.tril(jnp.ones((2 * length, 2 * length), bool))
+        attn_mask = causal[None, None] & token_mask[:, None, None, :]
+        for _ in range(self.layers):
+            x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
+        h = nn.LayerNorm()(x).reshape(batch, length, 2, d)[:, :, 1]  # the a_t tokens
+
+        if self.bidirectional:
+            q, k, v = jnp.split(nn.Dense(2 * d + 1)(h), [d, 2 * d], axis=-1)
+            logits = jnp.einsum("bqd,bkd->bqk", q, k) / math.sqrt(d)
+            logits = jnp.where(mask[:, None, :], logits, BIG_NEG)
+            reward = jnp.einsum("bqk,bk->bq", jax.nn.softmax(logits, axis=-1), v[..., 0])
+        else:
+            reward = nn.Dense(1)(nn.relu(nn.Dense(max(d // 2, 1))(h)))[..., 0]
+        next_obs = nn.Dense(self.obs_dim)(h) if self.state_head else None
+        return reward, next_obs

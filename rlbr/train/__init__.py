@@ -1,0 +1,1 @@
+"""The training loop (Algorithm 1), its configuration, run directories and checkpoints."""

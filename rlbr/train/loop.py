@@ -1,0 +1,290 @@
+"""The training loop: the paper's Algorithm 1 with a pluggable reward-redistribution stage.
+
+Collect a step, store the transition and the bags that closed; every `update_every` steps let the
+method label new bags and train its reward model, then run a burst of agent updates in one jitted
+call. Evaluate, log and checkpoint on their own cadences. The loop is deterministic given the seed:
+every random draw comes from keys and generators that the checkpoint saves, and each episode starts
+from a reset seeded by (seed, episode index), so a resumed run lands where an uninterrupted one does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from rlbr.bags import parse_bags
+from rlbr.buffer import DeviceMirror, ReplayBuffer
+from rlbr.envs import make_env
+from rlbr.errors import RlbrError
+from rlbr.methods import make_method
+from rlbr.train import checkpoint
+from rlbr.train.config import TrainConfig
+from rlbr.train.rundir import CsvLog, run_path, spec_record, write_json
+
+EVAL_COLUMNS = ["env_step", "return_mean", "return_std", "returns"]
+
+
+class Interrupted(Exception):
+    """SIGTERM or SIGINT arrived; a checkpoint was written."""
+
+    def __init__(self, signum: int, step: int):
+        super().__init__(f"interrupted by signal {signum} at step {step}")
+        self.signum, self.step = signum, step
+
+
+def episode_seed(seed: int, stream: int, index: int) -> int:
+    """A reset seed per (run seed, stream, episode): train episodes are stream 0, eval 1."""
+    return int(np.random.SeedSequence([seed, stream, index]).generate_state(1)[0])
+
+
+def validate(config: TrainConfig) -> None:
+    """Refuse bad input before anything is created on disk."""
+    from rlbr.methods import METHODS
+
+    if config.method not in METHODS:
+        raise RlbrError(f"unknown method {config.method!r} (choose from {', '.join(METHODS)})")
+    for name in ("steps", "update_every", "eval_every", "eval_episodes", "log_every",
+                 "checkpoint_every", "buffer_size"):
+        if getattr(config, name) <= 0:
+            raise RlbrError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    if config.start_steps < 0 or config.updates_per_step < 0:
+        raise RlbrError("--start-steps and --updates-per-step must not be negative")
+    parse_bags(config.bags)
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, directory: Path):
+        self.config, self.dir = config, directory
+        c = config
+        self.spec = parse_bags(c.bags)
+        self.env = make_env(c.env, bags=self.spec, seed=c.seed)
+        self.eval_envs = [make_env(c.env, bags="dense", seed=c.seed + 42) for _ in range(c.eval_episodes)]
+        obs_dim = int(np.prod(self.env.observation_space.shape))
+        act_dim = int(np.prod(self.env.action_space.shape))
+        self.buffer = ReplayBuffer(min(c.buffer_size, c.steps), obs_dim, act_dim)
+        self.mirror = DeviceMirror(self.buffer)
+        self.method = make_method(c, obs_dim, act_dim)
+        key = jax.random.PRNGKey(c.seed)
+        self.key, agent_key = jax.random.split(key)
+        self.agent = self.method.create_agent(agent_key)
+        self.explore_rng = np.random.default_rng([c.seed, 3])
+        self.act_dim = act_dim
+        # Counters, all saved in checkpoints.
+        self.step = 0
+        self.episode = 0
+        self.episode_start = 0
+        self.label_cursor = 0  # absolute transitions before this were handed to method.label
+        self.bag_cursor = 0  # bag ids before this were handed to method.label
+        self.wall_before = 0.0  # wall time of earlier sessions of this run
+        self.last_eval = math.nan
+        self.metrics: dict[str, float] = {}
+        self.stop_signal: int | None = None
+
+        self.eval_log = CsvLog(directory / "eval.csv", EVAL_COLUMNS)
+        self.train_log = CsvLog(directory / "train.csv",
+                                ["env_step", "wall_s", "steps_per_s", *self.method.metric_names])
+
+    # --- one session of the run ----------------------------------------------------------
+    def run(self, resume: bool) -> dict:
+        from tensorboardX import SummaryWriter
+
+        if resume and checkpoint.exists(self.dir):
+            checkpoint.restore(self)
+            self._replay_current_episode()
+        else:
+            self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, 0, 0))
+        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=self.step)
+        self.session_start, self.session_step0 = time.perf_counter(), self.step
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        progress = self._progress()
+        try:
+            while self.step < self.config.steps:
+                self._env_step()
+                progress.update(1)
+                self._on_step_done(progress)
+                if self.stop_signal is not None:
+                    self.save_checkpoint()
+                    raise Interrupted(self.stop_signal, self.step)
+            if self.step % self.config.eval_every != 0:
+                self._evaluate(progress)
+            self.save_checkpoint()
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+            progress.close()
+            self.tb.close()
+        summary = {"status": "finished", "env_step": self.step, "final_return": self.last_eval,
+                   "wall_s": self.wall_s(), "method": self.config.method, "env": self.config.env,
+                   "bags": self.config.bags, "seed": self.config.seed}
+        write_json(self.dir / "summary.json", summary)
+        return summary
+
+    def _on_signal(self, signum, frame):
+        self.stop_signal = signum
+
+    def wall_s(self) -> float:
+        return self.wall_before + time.perf_counter() - self.session_start
+
+    # --- acting and storing ----------------------------------------------------------------
+    def _env_step(self) -> None:
+        c = self.config
+        if self.step < c.start_steps:
+            action = self.explore_rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
+        else:
+            self.key, act_key = jax.random.split(self.key)
+            action = self.method.act(self.agent, self.obs, act_key)
+        self._store(action, *self.env.step(action))
+
+    def _store(self, action, next_obs, reward, terminated, truncated, info) -> None:
+        b = self.buffer
+        b.add(self.obs, action, next_obs, info["step_reward"], terminated, truncated,
+              self.episode, info["episode_step"])
+        for bag in info["bags"]:
+            b.add_bag(self.episode_start + bag.start, self.episode_start + bag.end, bag.reward)
+        b.mark_settled(self.episode_start + info["settled"])
+        self.step += 1
+        if terminated or truncated:
+            self.episode += 1
+            self.episode_start = b.total
+            self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, 0, self.episode))
+        else:
+            self.obs = next_obs
+
+    def _replay_current_episode(self) -> None:
+        """Bring the env back to where the checkpoint was: reset it as the episode began and
+        replay the episode's stored actions, checking that it retraces the stored observations."""
+        self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, 0, self.episode))
+        rows = self.buffer.rows(np.arange(self.episode_start, self.buffer.total))
+        for row in rows:
+            if not np.array_equal(self.obs, self.buffer.obs[row]):
+                raise RlbrError(f"environment {self.config.env} did not retrace its stored episode "
+                                "on resume (non-deterministic reset or step); cannot resume mid-episode")
+            self.obs, *_ = self.env.step(self.buffer.action[row])
+
+    # --- cadences --------------------------------------------------------------------------
+    def _on_step_done(self, progress) -> None:
+        c, step = self.config, self.step
+        if step % c.update_every == 0 and step >= c.start_steps:
+            self._update()
+        if step % c.eval_every == 0:
+            self._evaluate(progress)
+        if step % c.log_every == 0:
+            self._log_train()
+        if step % c.checkpoint_every == 0 and step < c.steps:
+            self.save_checkpoint()
+
+    def _label(self) -> None:
+        b = self.buffer
+        bags = b.bags(max(self.bag_cursor, b.oldest_bag), b.bags_total)
+        lo = max(self.label_cursor, b.oldest)
+        self.method.label(b, bags, lo, b.settled)
+        self.bag_cursor, self.label_cursor = b.bags_total, b.settled
+
+    def _update(self) -> None:
+        c, b = self.config, self.buffer
+        self._label()
+        self.key, model_key = jax.random.split(self.key)
+        model_metrics = self.method.update(b, model_key, self.step)
+        if b.settled <= b.oldest:
+            return
+        self.mirror.sync(b)
+        num_updates = int(round(c.update_every * c.updates_per_step))
+        if num_updates == 0:
+            return
+        self.agent, agent_metrics = self.method.update_agent(self.agent, self.mirror, b, num_updates)
+        self.metrics = {k: float(v) for k, v in {**agent_metrics, **model_metrics}.items()}
+
+    def _evaluate(self, progress) -> None:
+        returns = evaluate(self.method, self.agent, self.eval_envs, self.config.seed)
+        self.last_eval = float(np.mean(returns))
+        row = {"env_step": self.step, "return_mean": self.last_eval,
+               "return_std": float(np.std(returns)), "returns": " ".join(f"{r:.6g}" for r in returns)}
+        self.eval_log.append(row)
+        self.tb.add_scalar("eval/return", self.last_eval, self.step)
+        progress.set_postfix_str(f"eval {self.last_eval:.1f}")
+        if self.config.no_progress:
+            rate = (self.step - self.session_step0) / max(time.perf_counter() - self.session_start, 1e-9)
+            eta = (self.config.steps - self.step) / max(rate, 1e-9)
+            print(f"step {self.step}/{self.config.steps}  eval {self.last_eval:.1f} "
+                  f"± {row['return_std']:.1f}  {rate:.0f} steps/s  ETA {eta / 60:.1f} min", flush=True)
+
+    def _log_train(self) -> None:
+        rate = (self.step - self.session_step0) / max(time.perf_counter() - self.session_start, 1e-9)
+        self.train_log.append({"env_step": self.step, "wall_s": self.wall_s(), "steps_per_s": rate,
+                               **self.metrics})
+        for name, value in self.metrics.items():
+            self.tb.add_scalar(f"train/{name}", value, self.step)
+        self.tb.add_scalar("train/steps_per_s", rate, self.step)
+
+    def _progress(self):
+        from tqdm import tqdm
+
+        return tqdm(total=self.config.steps, initial=self.step, disable=self.config.no_progress,
+                    unit="step", dynamic_ncols=True, desc=f"{self.config.method} {self.config.env}")
+
+    def save_checkpoint(self) -> None:
+        checkpoint.save(self)
+
+
+def evaluate(method, agent, envs, seed: int) -> np.ndarray:
+    """True returns of one deterministic episode per env, all envs stepped in lockstep so that
+    the policy runs once per step on the whole batch. The same reset seeds every time: each
+    evaluation scores the policy from the same start states."""
+    obs = np.stack([env.reset(seed=episode_seed(seed, 1, i))[0] for i, env in enumerate(envs)])
+    returns = np.zeros(len(envs))
+    alive = np.ones(len(envs), dtype=bool)
+    while alive.any():
+        actions = method.act_deterministic(agent, obs)
+        for i in np.flatnonzero(alive):
+            obs[i], _, terminated, truncated, info = envs[i].step(actions[i])
+            returns[i] += info["step_reward"]
+            alive[i] = not (terminated or truncated)
+    return returns
+
+
+def train(config: TrainConfig) -> dict:
+    """Run (or resume) one training run; returns its summary."""
+    validate(config)
+    directory = run_path(config.out, config.env, config.bags, config.method, config.seed)
+    spec_file = directory / "spec.json"
+    if directory.exists() and any(directory.iterdir()):
+        if not config.resume:
+            raise RlbrError(f"run directory {directory} exists; pass --resume to continue it "
+                            "or choose another --out")
+        summary_file = directory / "summary.json"
+        if summary_file.exists():
+            summary = json.loads(summary_file.read_text())
+            if summary.get("status") == "finished":
+                return summary
+        if spec_file.exists():
+            saved = json.loads(spec_file.read_text())["config"]
+            config = _resumed_config(config, saved)
+    directory.mkdir(parents=True, exist_ok=True)
+    if not spec_file.exists():
+        write_json(spec_file, spec_record(config))
+    trainer = Trainer(config, directory)
+    try:
+        return trainer.run(resume=config.resume)
+    except RlbrError as e:
+        # The failing step was never stored: the run up to it is consistent and kept.
+        trainer.save_checkpoint()
+        write_json(directory / "summary.json", {"status": "failed", "error": str(e),
+                                                "env_step": trainer.step})
+        raise
+
+
+def _resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:
+    """A resumed run keeps its saved configuration (only how progress is shown may change)."""
+    from rlbr.agents.sac import SACConfig
+
+    saved = dict(saved)
+    saved["sac"] = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["sac"].items()})
+    restored = TrainConfig(**saved)
+    return dataclasses.replace(restored, resume=True, no_progress=config.no_progress)
