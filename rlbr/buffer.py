@@ -467,8 +467,8 @@ class ReplayBuffer:
             "bags_total": self._bags_total, "oldest_bag": self._oldest_bag,
             "blocks": blocks, "mutable": mutable, "files": files,
         }
-        if previous:
-            os.replace(directory / MANIFEST, directory / MANIFEST_PREVIOUS)
+        if previous:  # a copy, not a rename: manifest.json must exist at every moment
+            _write_atomic(directory / MANIFEST_PREVIOUS, (directory / MANIFEST).read_bytes())
         _write_manifest(directory, manifest)
         keep = set(files) | set(previous["files"] if previous else ())
         for path in directory.iterdir():
@@ -485,7 +485,7 @@ class ReplayBuffer:
         directory = Path(directory)
         if save is None:
             m = _previous_manifest(directory, strict=True)
-        else:  # a crash between the two renames of `save` may leave only the previous manifest
+        else:
             found = [_previous_manifest(directory, name=n) for n in (MANIFEST, MANIFEST_PREVIOUS)]
             m = next((f for f in found if f is not None and f["save"] == save), None)
             if m is None:

@@ -282,16 +282,24 @@ def test_save_load_round_trip_and_incremental(tmp_path):
     second = block_files(tmp_path)
     kept = [f"block-{b:07d}-000000.npz" for b in range(2, 7)]
     assert {name: second[name] for name in kept} == {name: first[name] for name in kept}
-    assert sorted(set(second) - set(kept)) == [f"block-{b:07d}-000001.npz" for b in (7, 8, 9)]
-    assert sorted(p.name for p in tmp_path.glob("mutable-*")) == ["mutable-000001.npz"]
+    # the previous save's files stay (loadable by number) until the next save
+    assert sorted(set(second) - set(kept)) == [
+        "block-0000001-000000.npz", "block-0000007-000000.npz",
+        *[f"block-{b:07d}-000001.npz" for b in (7, 8, 9)]]
+    assert sorted(p.name for p in tmp_path.glob("mutable-*")) == ["mutable-000000.npz",
+                                                                   "mutable-000001.npz"]
+    previous = ReplayBuffer.load(tmp_path, save=0)
+    assert (previous.total, previous.oldest) == (120, 20)
     # the loaded buffer continues the lineage: its saves stay incremental
     fill(loaded, [10], "fixed:3", first_episode=4)  # total 155, oldest 55: block 2 evicted
     loaded.save(tmp_path, block_size=16)
     assert_same(loaded, ReplayBuffer.load(tmp_path))
     third = block_files(tmp_path)
     assert all(third[name] == second[name] for name in set(third) & set(second))
-    assert set(second) - set(third) == {"block-0000002-000000.npz", "block-0000009-000001.npz"}
+    assert set(second) - set(third) == {"block-0000001-000000.npz", "block-0000007-000000.npz"}
     assert set(third) - set(second) == {"block-0000009-000002.npz"}
+    with pytest.raises(RlbrError, match="no intact save 0"):
+        ReplayBuffer.load(tmp_path, save=0)
 
 
 def test_crash_before_manifest_leaves_previous_save(tmp_path, monkeypatch):
@@ -312,8 +320,10 @@ def test_crash_before_manifest_leaves_previous_save(tmp_path, monkeypatch):
     monkeypatch.undo()
     buf.save(tmp_path, block_size=8)  # the next save replaces the crashed one's files
     assert_same(buf, ReplayBuffer.load(tmp_path))
-    listed = json.loads((tmp_path / "manifest.json").read_text())["files"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*listed, "manifest.json"])
+    listed = {*json.loads((tmp_path / "manifest.json").read_text())["files"],
+              *json.loads((tmp_path / "manifest.previous.json").read_text())["files"]}
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [*listed, "manifest.json", "manifest.previous.json"])
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "delete", "manifest", "manifest-edit",

@@ -1,15 +1,13 @@
 """SAC: determinism, the squashed-Gaussian density, replay-window sampling, truncation
 bootstrapping, serialisation, and learning Pendulum-v1 from dense rewards."""
 
-import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import serialization
-from gymnasium.wrappers import RescaleAction
 
-from rlbr.agents import SAC, SACConfig, act, act_deterministic, q_values, update
+from rlbr.agents import SAC, SACConfig, q_values, update
 from rlbr.agents.networks import sample_tanh_normal
 
 # The small tests share one config, capacity and burst length, so they share one compilation.
@@ -120,54 +118,4 @@ def test_serialisation_round_trip():
     assert leaves_equal(burst(restored), burst(agent))
 
 
-def pendulum():
-    """Pendulum-v1 with actions in [-1, 1]; it never terminates, only truncates at 200 steps."""
-    return RescaleAction(gym.make("Pendulum-v1"), np.float32(-1), np.float32(1))
-
-
-def evaluate(agent, episodes=5):
-    env = pendulum()
-    returns = []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=1000 + i)
-        done, total = False, 0.0
-        while not done:
-            action = np.asarray(act_deterministic(agent, obs))
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns))
-
-
-def train_pendulum(seed, total_steps=8000, warmup=1000, burst=50):
-    """Collect into a numpy ring (it never wraps); run `burst` updates every `burst` env steps."""
-    env = pendulum()
-    env.action_space.seed(seed)
-    agent = SAC.create(jax.random.PRNGKey(seed), 3, 1, SACConfig(hidden_dims=(64, 64)))
-    keys = np.asarray(jax.random.split(jax.random.PRNGKey(seed + 1), total_steps))
-    ring = {
-        "obs": np.zeros((total_steps, 3), np.float32),
-        "action": np.zeros((total_steps, 1), np.float32),
-        "reward": np.zeros(total_steps, np.float32),
-        "next_obs": np.zeros((total_steps, 3), np.float32),
-        "discount": np.zeros(total_steps, np.float32),
-    }
-    obs, _ = env.reset(seed=seed)
-    for t in range(total_steps):
-        action = env.action_space.sample() if t < warmup else np.asarray(act(agent, obs, keys[t]))
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        discount = 1.0 - terminated  # the time limit truncates: still bootstrap
-        for name, value in zip(ring, (obs, action, reward, next_obs, discount)):
-            ring[name][t] = value
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-        if t + 1 >= warmup and (t + 1) % burst == 0:
-            data = {k: jnp.asarray(v) for k, v in ring.items()}
-            agent, _ = update(agent, data, 0, t + 1, total_steps, burst)
-    return agent
-
-
-def test_pendulum_learns():
-    assert evaluate(train_pendulum(seed=0)) > -300
+# Learning Pendulum-v1 with dense bags through the real training loop: tests/test_train.py.

@@ -56,7 +56,7 @@ def validate(config: TrainConfig) -> None:
             raise RlbrError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
     if config.start_steps < 0 or config.updates_per_step < 0:
         raise RlbrError("--start-steps and --updates-per-step must not be negative")
-    parse_bags(config.bags)
+    make_env(config.env, bags=config.bags).close()  # unknown env ids, bad specs, discrete actions
 
 
 class Trainer:
@@ -115,6 +115,12 @@ class Trainer:
             if self.step % self.config.eval_every != 0:
                 self._evaluate(progress)
             self.save_checkpoint()
+        except RlbrError as e:
+            # The failing step was never stored: the run up to it is consistent and kept.
+            self.save_checkpoint()
+            write_json(self.dir / "summary.json", {"status": "failed", "error": str(e),
+                                                   "env_step": self.step})
+            raise
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)
@@ -269,15 +275,7 @@ def train(config: TrainConfig) -> dict:
     directory.mkdir(parents=True, exist_ok=True)
     if not spec_file.exists():
         write_json(spec_file, spec_record(config))
-    trainer = Trainer(config, directory)
-    try:
-        return trainer.run(resume=config.resume)
-    except RlbrError as e:
-        # The failing step was never stored: the run up to it is consistent and kept.
-        trainer.save_checkpoint()
-        write_json(directory / "summary.json", {"status": "failed", "error": str(e),
-                                                "env_step": trainer.step})
-        raise
+    return Trainer(config, directory).run(resume=config.resume)
 
 
 def _resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Learning benchmark of the methods without a learned reward model (issue 3):
+#   Pendulum-v1, traj bags, 5 seeds, 20k steps (eval every 1000 steps);
+#   Hopper-v5, fixed:100 bags, 3 seeds, 100k steps (eval every 5000 steps).
+# Every run is `rlbr train ... --resume`, so rerunning this script continues unfinished runs from
+# their checkpoints and skips finished ones. Two workers, each pinned to one core.
+# Usage: OUT=/path/to/runs bash benchmarks/issue3_learning.sh
+set -u
+OUT=${OUT:-runs/issue3}
+METHODS="oracle sac uniform ircr"
+jobs() {
+  for seed in 0 1 2 3 4; do for m in $METHODS; do
+    echo "--env Pendulum-v1 --bags traj --method $m --seed $seed --steps 20000 --eval-every 1000"
+  done; done
+  for seed in 0 1 2; do for m in $METHODS; do
+    echo "--env Hopper-v5 --bags fixed:100 --method $m --seed $seed --steps 100000"
+  done; done
+}
+worker() {  # worker CORE: runs every other job of the list
+  jobs | awk -v w="$1" 'NR % 2 == w' | while read -r args; do
+    echo "$(date -u +%FT%TZ) core $1: rlbr train $args"
+    taskset -c "$1" rlbr train $args --out "$OUT" --resume --no-progress > /dev/null 2>&1 \
+      || echo "$(date -u +%FT%TZ) core $1: FAILED: $args"
+  done
+}
+worker 0 & worker 1 & wait

@@ -1,0 +1,406 @@
+"""RBT, the Reward Bag Transformer (methods.md §3), and its three ablations.
+
+A transformer reads a bag-aligned window of (s_t, a_t) pairs and gives every step a reward r̂_t;
+it is trained so that the r̂ of each whole bag in the window sum to the bag's reward (plus a
+next-state loss), and SAC trains on r̂. Departures from the authors' code, all from §6:
+
+- targets are whole bags only (the buffer's bag-aligned windows), never partial bags and never
+  step rewards; overlapping bags each give their own term, gap steps get no target;
+- the same windows (bag-aligned, within one episode, episode timesteps, padded and masked) serve
+  training and relabelling, and relabelling uses every output of one forward pass per window;
+- tokens are s_t, a_t and both heads read the a_t token (see rlbr.methods.transformer);
+- the bidirectional layer scales q·k by 1/sqrt(d), as the paper writes;
+- weight decay skips biases and LayerNorm scales.
+
+Window length W: at least `min_window` (several short bags share a window) and at least the
+longest bag the protocol can produce (fixed: L, range and arbitrary: HI). Whole-episode bags
+(`traj`) have no such bound: W grows, in multiples of `min_window`, to the longest settled bag
+seen so far, up to `max_episode_steps` (each new W costs one compilation). A settled bag longer
+than `max_episode_steps` raises RlbrError instead of silently never being a target.
+
+Schedule (`update`): nothing until a bag has settled; the first call pre-trains for
+`pretrain_steps` and relabels every live settled step. Then every `train_every` env steps:
+`train_steps` gradient steps, a relabel of the steps that settled since the previous round, and
+the next slice of a rolling refresh that relabels every live settled step once per
+`refresh_every` env steps. `label` gives new steps the uniform share R(B)/|B| until the model is
+first trained and the model's r̂ afterwards, so SAC never sees unlabelled steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization, struct
+
+from rlbr.agents import sac
+from rlbr.bags import parse_bags
+from rlbr.buffer import ReplayBuffer, Windows
+from rlbr.errors import RlbrError
+from rlbr.methods.simple import Uniform
+from rlbr.methods.transformer import RewardBagTransformer
+
+INIT_STREAM = 5
+"""Folded into the run seed for the model's initial key, apart from the agent's key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RBTConfig:
+    """RBT hyper-parameters. The defaults are ours, sized for a CPU; `PAPER` below holds the
+    published ones. Sources: [P] paper, [C] authors' code, [I] ours."""
+
+    layers: int = 2
+    """Causal transformer blocks ([P][C]: 3)."""
+    width: int = 64
+    """Embedding width, also the q/k width of the bidirectional layer ([P][C]: 256)."""
+    heads: int = 2
+    """Causal attention heads ([P]: 4, [C]: 1)."""
+    mlp_ratio: int = 4
+    """MLP inner width / width ([C]: 1024 / 256)."""
+    dropout: float = 0.1
+    """Embedding, attention and residual dropout ([P][C]: 0.1)."""
+    beta: float = 1.0
+    """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
+    lr: float = 3e-4
+    """Peak learning rate, reached after the linear warm-up ([P]: 1e-4)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay on kernels and the timestep table ([P][C]: 1e-4)."""
+    warmup_steps: int = 100
+    """Linear warm-up from 0 ([P]: 100, [C]: 800)."""
+    decay_steps: int | None = None
+    """Length of a cosine decay to `end_lr` counted from step 0 (then constant); None keeps the
+    peak after warm-up, as the model must keep up with new data."""
+    end_lr: float = 1e-5
+    batch_size: int = 32
+    """Windows per gradient step ([P][C]: 64)."""
+    min_window: int = 100
+    """Shortest window, in steps, and the unit W grows by for whole-episode bags."""
+    max_episode_steps: int = 1000
+    """Episode-length cap: the longest window and the timestep table (this + 1 rows)."""
+    pretrain_steps: int = 500
+    """Gradient steps of the first fit."""
+    train_every: int = 1000
+    """Env steps between training rounds."""
+    train_steps: int = 50
+    """Gradient steps per round (one jitted lax.scan)."""
+    refresh_every: int = 20_000
+    """Env steps in which the rolling refresh relabels every live settled step once."""
+    relabel_batch: int = 256
+    """Windows per forward pass when relabelling."""
+
+
+PAPER = RBTConfig(
+    layers=3, width=256, heads=4, lr=1e-4, weight_decay=1e-4, warmup_steps=100, batch_size=64,
+    min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_every=1000,
+)
+"""[P] 3 x 256, 4 heads, batch 64, lr 1e-4 (constant after the 100-step warm-up; the paper names
+no decay), 500-step training windows. "100 pre-training iterations, then 10 after each new
+trajectory" and "10,000 total gradient steps" agree when an iteration is one gradient step and a
+trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
+1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C]."""
+
+BATCH_FIELDS = ("obs", "action", "next_obs", "timestep", "mask", "bag_lo", "bag_hi",
+                "bag_reward", "bag_mask")
+TRAIN_METRICS = ("rbt_loss", "rbt_bag_loss", "rbt_state_loss", "rbt_lr")
+RECOVERY_METRICS = ("recovery_pearson", "recovery_pearson_uniform", "recovery_bag_error")
+
+
+def as_batch(windows: Windows, leading: tuple[int, ...] | None = None) -> dict[str, np.ndarray]:
+    """The arrays the model trains on, with the window axis optionally split into `leading`."""
+    batch = {f: getattr(windows, f) for f in BATCH_FIELDS}
+    if leading is not None:
+        batch = {k: v.reshape(*leading, *v.shape[1:]) for k, v in batch.items()}
+    return batch
+
+
+# --------------------------------------------------------------------- learner (pure JAX)
+
+
+class RBTLearner(struct.PyTreeNode):
+    """The reward model's whole training state; build it with `RBTLearner.create`."""
+
+    params: Any
+    opt_state: optax.OptState
+    key: jax.Array
+    step: jax.Array
+    model: RewardBagTransformer = struct.field(pytree_node=False)
+    config: RBTConfig = struct.field(pytree_node=False)
+
+    @classmethod
+    @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5, 6))
+    def create(cls, key: jax.Array, obs_dim: int, act_dim: int, config: RBTConfig,
+               bidirectional: bool = True, state_head: bool = True) -> RBTLearner:
+        model = RewardBagTransformer(
+            obs_dim=obs_dim, width=config.width, layers=config.layers, heads=config.heads,
+            mlp_ratio=config.mlp_ratio, dropout=config.dropout,
+            max_timestep=config.max_episode_steps, bidirectional=bidirectional,
+            state_head=state_head)
+        key, init_key = jax.random.split(key)
+        params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
+                            jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool))
+        learner = cls(params=params, opt_state=None, key=key, step=jnp.zeros((), jnp.int32),
+                      model=model, config=config)
+        return learner.replace(opt_state=learner.tx.init(params))
+
+    # Rebuilt from the config, not stored: optax closures compare by identity (see sac.SAC).
+    @property
+    def schedule(self) -> optax.Schedule:
+        c = self.config
+        if c.decay_steps is None:
+            return optax.linear_schedule(0.0, c.lr, c.warmup_steps)
+        return optax.warmup_cosine_decay_schedule(0.0, c.lr, c.warmup_steps, c.decay_steps,
+                                                  c.end_lr)
+
+    @property
+    def tx(self) -> optax.GradientTransformation:
+        decay = lambda params: jax.tree.map(lambda p: p.ndim >= 2, params)
+        return optax.adamw(self.schedule, weight_decay=self.config.weight_decay, mask=decay)
+
+
+def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
+    """Σ r̂ over window positions lo..hi (inclusive), (B, W) x (B, K) -> (B, K), from one
+    masked cumulative sum: cs[hi + 1] - cs[lo]."""
+    cs = jnp.pad(jnp.cumsum(jnp.where(mask, reward, 0.0), axis=1), ((0, 0), (1, 0)))
+    return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
+
+
+def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False):
+    """Mean over real bags of (Σ_B r̂ - R(B))², plus beta x the next-state MSE over real steps."""
+    reward, next_obs = learner.model.apply(
+        params, batch["obs"], batch["action"], batch["timestep"], batch["mask"],
+        deterministic=deterministic, rngs={"dropout": key})
+    errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
+                        - batch["bag_reward"])
+    bag_loss = jnp.where(batch["bag_mask"], errors, 0.0).sum() / jnp.maximum(batch["bag_mask"].sum(), 1)
+    state_loss = jnp.zeros(())
+    if next_obs is not None:
+        se = jnp.square(next_obs - batch["next_obs"]).mean(-1)
+        state_loss = jnp.where(batch["mask"], se, 0.0).sum() / jnp.maximum(batch["mask"].sum(), 1)
+    loss = bag_loss + learner.config.beta * state_loss
+    return loss, {"rbt_loss": loss, "rbt_bag_loss": bag_loss, "rbt_state_loss": state_loss}
+
+
+def update_step(learner: RBTLearner, batch: dict) -> tuple[RBTLearner, dict]:
+    key, dropout_key = jax.random.split(learner.key)
+    grads, metrics = jax.grad(loss_fn, has_aux=True)(learner.params, learner, batch, dropout_key)
+    updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
+    metrics["rbt_lr"] = learner.schedule(learner.step)
+    learner = learner.replace(params=optax.apply_updates(learner.params, updates),
+                              opt_state=opt_state, key=key, step=learner.step + 1)
+    return learner, metrics
+
+
+@jax.jit
+def update(learner: RBTLearner, batches: dict) -> tuple[RBTLearner, dict]:
+    """One gradient step per leading slice of `batches` (as_batch of (steps, batch) windows),
+    all in one lax.scan; returns the learner and each metric's mean over the steps."""
+    learner, metrics = jax.lax.scan(update_step, learner, batches)
+    return learner, jax.tree.map(jnp.mean, metrics)
+
+
+@jax.jit
+def predict(learner: RBTLearner, obs, action, timestep, mask) -> jax.Array:
+    """r̂ (B, W) of windows, dropout off."""
+    return learner.model.apply(learner.params, obs, action, timestep, mask)[0]
+
+
+# --------------------------------------------------------------------- numpy side: windows in, rewards out
+
+
+def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 256) -> np.ndarray:
+    """r̂ (B, W) of any number of windows, one forward pass per window, `batch` windows per call.
+    The last call is padded with empty windows to a power of two (>= 8) to bound compilations."""
+    n = len(windows.index)
+    out = np.zeros(windows.mask.shape, np.float32)
+    for start in range(0, n, batch):
+        m = min(batch, n - start)
+        size = min(batch, max(8, 1 << (m - 1).bit_length()))
+        part = slice(start, start + m)
+        pad = lambda x: np.concatenate([x, np.zeros((size - m, *x.shape[1:]), x.dtype)])
+        out[part] = np.asarray(predict(learner, pad(windows.obs[part]), pad(windows.action[part]),
+                                       pad(windows.timestep[part]), pad(windows.mask[part])))[:m]
+    return out
+
+
+def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
+            batch: int = 256) -> int:
+    """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
+    pass per tiled window; returns the number of steps written."""
+    windows, output = buffer.tile_windows(lo, hi, length)
+    reward = predict_windows(learner, windows, batch)
+    buffer.write_rewards(windows.index[output], reward[output])
+    return int(output.sum())
+
+
+def pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson correlation; nan when either side is constant or there are < 2 points."""
+    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def uniform_share(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
+    """R(B)/|B| summed over the live bags covering each of the (live, non-empty) steps `idx`:
+    the label `uniform` writes."""
+    lo, hi = int(idx.min()), int(idx.max()) + 1
+    table = buffer.bags()
+    near = (table.end >= lo) & (table.start < hi)
+    steps, segment = buffer.bag_steps(table.id[near])
+    share = (table.reward[near] / (table.end[near] - table.start[near] + 1))[segment]
+    inside = (steps >= lo) & (steps < hi)
+    total = np.zeros(hi - lo)
+    np.add.at(total, steps[inside] - lo, share[inside])
+    return total[idx - lo]
+
+
+def recovery(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
+             batch: int = 256) -> dict[str, float]:
+    """How well r̂ recovers the hidden step reward on the live settled steps in [lo, hi), from
+    the same tiled windows as relabelling: Pearson r of r̂ (and of the uniform share, for
+    reference) with buffer.step_reward, and the mean |Σ_B r̂ - R(B)| over the whole bags of
+    those windows. The step reward is read here only, never by training."""
+    windows, output = buffer.tile_windows(lo, hi, length)
+    if not output.any():
+        return dict.fromkeys(RECOVERY_METRICS, math.nan)
+    reward = predict_windows(learner, windows, batch)
+    idx = windows.index[output]
+    truth = buffer.step_reward[buffer.rows(idx)]
+    sums = np.asarray(bag_sums(reward, windows.mask, windows.bag_lo, windows.bag_hi))
+    errors = np.abs(sums - windows.bag_reward)[windows.bag_mask]
+    return {"recovery_pearson": pearson(reward[output], truth),
+            "recovery_pearson_uniform": pearson(uniform_share(buffer, idx), truth),
+            "recovery_bag_error": float(errors.mean()) if errors.size else math.nan}
+
+
+# --------------------------------------------------------------------- the Method
+
+
+class RBT(Uniform):
+    """The Reward Bag Transformer; labels like `uniform` until its model is first trained.
+
+    Reads its hyper-parameters from `config.rbt` (an RBTConfig) and the bag protocol from
+    `config.bags`; `config.seed` seeds the model.
+    """
+
+    name = "rbt"
+    bidirectional = True
+    state_head = True
+    metric_names = sac.METRIC_NAMES + TRAIN_METRICS + RECOVERY_METRICS
+
+    def __init__(self, config, obs_dim: int, act_dim: int):
+        super().__init__(config, obs_dim, act_dim)
+        self.rbt: RBTConfig = config.rbt
+        key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
+        self.learner = RBTLearner.create(key, obs_dim, act_dim, self.rbt, self.bidirectional,
+                                         self.state_head)
+        bound = parse_bags(config.bags).max_len or 1
+        self.window = min(max(self.rbt.min_window, bound), self.rbt.max_episode_steps)
+        self.trained = False
+        self.last_train = 0  # env step of the last training round
+        self.fresh_cursor = 0  # absolute: steps from here on settled after the last round
+        self.refresh_cursor = 0  # absolute: where the rolling refresh goes on
+        self.metrics: dict[str, float] = {}
+
+    def label(self, buffer, bags, lo, hi):
+        if not self.trained:
+            return super().label(buffer, bags, lo, hi)
+        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
+
+    def update(self, buffer, key, env_step):
+        c = self.rbt
+        if self.trained and env_step - self.last_train < c.train_every:
+            return self.metrics
+        table = buffer.bags()
+        settled = table.end < buffer.settled
+        if not settled.any():
+            return self.metrics
+        self._fit_window(int((table.end - table.start)[settled].max()) + 1)
+        held_out = (recovery(self.learner, buffer, self.fresh_cursor, buffer.settled, self.window,
+                             c.relabel_batch) if self.trained
+                    else dict.fromkeys(RECOVERY_METRICS, math.nan))
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
+        metrics = self._train(buffer, rng, c.train_steps if self.trained else c.pretrain_steps)
+        if self.trained:
+            self._relabel(buffer, self.fresh_cursor, buffer.settled)
+            self._refresh(buffer)
+        else:
+            self._relabel(buffer, buffer.oldest, buffer.settled)
+            self.refresh_cursor = buffer.settled
+        self.trained, self.last_train, self.fresh_cursor = True, env_step, buffer.settled
+        self.metrics = {**metrics, **held_out}
+        return self.metrics
+
+    def _fit_window(self, longest: int) -> None:
+        """Grow W to hold the longest settled bag (only whole-episode bags can need it)."""
+        c = self.rbt
+        if longest > c.max_episode_steps:
+            raise RlbrError(f"rbt: a bag of {longest} steps is longer than the longest window, "
+                            f"max_episode_steps = {c.max_episode_steps}; raise it")
+        if longest > self.window:
+            self.window = min(-(-longest // c.min_window) * c.min_window, c.max_episode_steps)
+
+    def _train(self, buffer: ReplayBuffer, rng: np.random.Generator, steps: int) -> dict[str, float]:
+        """`steps` gradient steps, in scans of at most `train_steps`, on freshly drawn windows."""
+        c, sums = self.rbt, {}
+        for done in range(0, steps, c.train_steps):
+            n = min(c.train_steps, steps - done)
+            windows = buffer.sample_windows(rng, n * c.batch_size, self.window)
+            self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
+            for k, v in metrics.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * n
+        return {k: v / steps for k, v in sums.items()}
+
+    def _relabel(self, buffer: ReplayBuffer, lo: int, hi: int) -> None:
+        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
+
+    def _refresh(self, buffer: ReplayBuffer) -> None:
+        """Relabel the next slice of the live settled steps, sized so that a sweep over all of
+        them takes `refresh_every` env steps; the sweep restarts at the oldest step."""
+        n = -(-buffer.size * self.rbt.train_every // self.rbt.refresh_every)
+        lo = max(self.refresh_cursor, buffer.oldest)
+        if lo >= buffer.settled:
+            lo = buffer.oldest
+        hi = min(lo + n, buffer.settled)
+        self._relabel(buffer, lo, hi)
+        self.refresh_cursor = hi
+
+    def state_dict(self):
+        return {"learner": serialization.to_state_dict(self.learner), "window": self.window,
+                "trained": self.trained, "last_train": self.last_train,
+                "fresh_cursor": self.fresh_cursor, "refresh_cursor": self.refresh_cursor,
+                "metrics": dict(self.metrics)}
+
+    def load_state_dict(self, state):
+        self.learner = serialization.from_state_dict(self.learner, state["learner"])
+        self.window, self.trained = int(state["window"]), bool(state["trained"])
+        self.last_train, self.fresh_cursor = int(state["last_train"]), int(state["fresh_cursor"])
+        self.refresh_cursor = int(state["refresh_cursor"])
+        self.metrics = {k: float(v) for k, v in state["metrics"].items()}
+
+
+class RBTNoBidir(RBT):
+    """Ablation: an MLP head on each step's output instead of the bidirectional layer."""
+
+    name = "rbt-nobidir"
+    bidirectional = False
+
+
+class RBTNoState(RBT):
+    """Ablation: no next-state head, so no next-state loss."""
+
+    name = "rbt-nostate"
+    state_head = False
+
+
+class RBTNone(RBT):
+    """Ablation: both of the above."""
+
+    name = "rbt-none"
+    bidirectional = False
+    state_head = False

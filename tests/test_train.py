@@ -1,0 +1,210 @@
+"""The training loop end to end: determinism, resume after a kill, every method, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from rlbr.agents.sac import SACConfig
+from rlbr.cli import main
+from rlbr.methods import METHODS
+from rlbr.train.config import TrainConfig
+from rlbr.train.loop import train
+from rlbr.train.rundir import read_csv, run_path
+
+TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, update_every=50,
+            eval_every=300, eval_episodes=2, log_every=100, checkpoint_every=250,
+            buffer_size=10_000, no_progress=True)
+TINY_SAC = SACConfig(hidden_dims=(32, 32), batch_size=32)
+TINY_FLAGS = ["--env", "Pendulum-v1", "--bags", "fixed:20", "--steps", "1500",
+              "--start-steps", "200", "--update-every", "50", "--eval-every", "300",
+              "--eval-episodes", "2", "--log-every", "100", "--checkpoint-every", "250",
+              "--buffer-size", "10000", "--no-progress",
+              "--sac.hidden-dims", "32", "32", "--sac.batch-size", "32"]
+
+
+def tiny(out: Path, **overrides) -> TrainConfig:
+    return TrainConfig(**{**TINY, "out": str(out), "sac": TINY_SAC, **overrides})
+
+
+def run_dir(config: TrainConfig) -> Path:
+    return run_path(config.out, config.env, config.bags, config.method, config.seed)
+
+
+def eval_rows(config: TrainConfig) -> list[dict]:
+    return read_csv(run_dir(config) / "eval.csv")
+
+
+def test_same_seed_gives_identical_eval(tmp_path):
+    a, b = tiny(tmp_path / "a"), tiny(tmp_path / "b")
+    train(a)
+    train(b)
+    assert (run_dir(a) / "eval.csv").read_bytes() == (run_dir(b) / "eval.csv").read_bytes()
+    c = tiny(tmp_path / "c", seed=1)
+    train(c)
+    assert eval_rows(c) != eval_rows(a)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_trains_end_to_end(tmp_path, method):
+    config = tiny(tmp_path, method=method, bags="arbitrary:10-30:-5..5", steps=400,
+                  eval_every=400)
+    summary = train(config)
+    assert summary["status"] == "finished" and summary["env_step"] == 400
+    rows = eval_rows(config)
+    assert [int(r["env_step"]) for r in rows] == [400]
+    assert np.isfinite(float(rows[0]["return_mean"]))
+    train_rows = read_csv(run_dir(config) / "train.csv")
+    assert len(train_rows) == 4 and np.isfinite(float(train_rows[-1]["critic_loss"]))
+    spec = json.loads((run_dir(config) / "spec.json").read_text())
+    assert spec["config"]["method"] == method and "jax" in spec["versions"]
+    assert list((run_dir(config) / "tb").iterdir())
+
+
+def test_pendulum_learns_with_dense_bags(tmp_path):
+    """SAC through the real loop reaches a deterministic return above -300 within 8k steps."""
+    config = tiny(tmp_path, bags="dense", method="sac", steps=8000, start_steps=1000,
+                  eval_every=8000, eval_episodes=5, checkpoint_every=8000,
+                  sac=SACConfig(hidden_dims=(64, 64)))
+    summary = train(config)
+    assert summary["final_return"] > -300
+
+
+def _cli(args: list[str], cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "rlbr.cli", "train", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240) -> None:
+    deadline = time.time() + timeout
+    while not path.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() < deadline, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM])
+def test_interrupted_run_resumes_to_the_same_result(tmp_path, signum):
+    """Kill a run mid-episode after its first checkpoint; resuming it gives the eval.csv of a run
+    that was never interrupted."""
+    whole = _cli(["--out", "whole", *TINY_FLAGS], tmp_path)
+    cut = _cli(["--out", "cut", *TINY_FLAGS], tmp_path)
+    cut_dir = run_path(str(tmp_path / "cut"), "Pendulum-v1", "fixed:20", "uniform", 0)
+    _wait_for(cut_dir / "checkpoint" / "checkpoint.json", cut)
+    if signum == signal.SIGTERM:
+        time.sleep(1.0)  # let it run past the checkpoint: SIGTERM must write its own
+    cut.send_signal(signum)
+    _, err = cut.communicate(timeout=120)
+    if signum == signal.SIGTERM:
+        assert cut.returncode == 128 + signal.SIGTERM and "--resume" in err
+        assert json.loads((cut_dir / "checkpoint" / "checkpoint.json").read_text())["step"] > 250
+    else:
+        assert cut.returncode == -signal.SIGKILL
+    assert not (cut_dir / "summary.json").exists()
+    resumed = _cli(["--out", "cut", "--resume", *TINY_FLAGS], tmp_path)
+    assert resumed.wait(timeout=300) == 0, resumed.communicate()
+    assert whole.wait(timeout=300) == 0, whole.communicate()
+    whole_dir = run_path(str(tmp_path / "whole"), "Pendulum-v1", "fixed:20", "uniform", 0)
+    assert (cut_dir / "eval.csv").read_text() == (whole_dir / "eval.csv").read_text()
+    steps = [int(r["env_step"]) for r in read_csv(cut_dir / "train.csv")]
+    assert steps == list(range(100, 1501, 100))  # no row lost or repeated across the resume
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def _flags(out: Path, **changes) -> list[str]:
+    flags = ["--out", str(out), *TINY_FLAGS]
+    for name, value in changes.items():
+        flags[flags.index(name) + 1] = value
+    return flags
+
+
+def test_unknown_method_and_negative_steps_are_refused(tmp_path, capsys):
+    assert main(["train", *_flags(tmp_path, **{"--steps": "300"}), "--method", "nope"]) == 2
+    assert "unknown method 'nope'" in _error_line(capsys)
+    assert main(["train", *_flags(tmp_path, **{"--steps": "-5"})]) == 2
+    assert "--steps must be positive" in _error_line(capsys)
+    assert main(["train", *_flags(tmp_path, **{"--bags": "fixed:0"})]) == 2
+    assert "bag length must be >= 1" in _error_line(capsys)
+    assert main(["train", *_flags(tmp_path), "--env", "NoSuchEnv-v0"]) == 2
+    assert "unknown environment" in _error_line(capsys)
+    assert not any(tmp_path.iterdir())  # nothing was created for refused input
+
+
+def test_existing_run_directory_needs_resume(tmp_path, capsys):
+    flags = _flags(tmp_path, **{"--steps": "300"})
+    assert main(["train", *flags]) == 0
+    capsys.readouterr()
+    before = (run_dir(tiny(tmp_path)) / "eval.csv").read_bytes()
+    assert main(["train", *flags]) == 2
+    assert "exists; pass --resume" in _error_line(capsys)
+    assert (run_dir(tiny(tmp_path)) / "eval.csv").read_bytes() == before
+    assert main(["train", *flags, "--resume"]) == 0  # finished: nothing to do, nothing lost
+
+
+class NanRewardEnv(gym.Env):
+    """Pendulum-shaped env whose reward turns NaN at step 30."""
+
+    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        reward = np.nan if self.t == 30 else 1.0
+        return np.zeros(3, np.float32), reward, False, self.t >= 50, {}
+
+
+def test_nan_reward_is_one_error_line_and_keeps_the_run(tmp_path, capsys):
+    gym.register("RlbrTestNanReward-v0", entry_point=NanRewardEnv)
+    flags = [*_flags(tmp_path, **{"--steps": "300", "--start-steps": "10"}),
+             "--env", "RlbrTestNanReward-v0"]
+    assert main(["train", *flags]) == 2
+    assert "non-finite reward nan" in _error_line(capsys)
+    directory = run_path(str(tmp_path), "RlbrTestNanReward-v0", "fixed:20", "uniform", 0)
+    assert json.loads((directory / "summary.json").read_text())["status"] == "failed"
+    assert json.loads((directory / "checkpoint" / "checkpoint.json").read_text())["step"] == 29
+
+
+@pytest.mark.parametrize("damage", ["flip-state", "drop-buffer-manifest", "truncate-meta"])
+def test_corrupt_checkpoint_is_refused(tmp_path, capsys, damage):
+    flags = _flags(tmp_path, **{"--steps": "300", "--checkpoint-every": "100"})
+    config = tiny(tmp_path, steps=300)
+    directory = run_dir(config)
+    assert main(["train", *flags]) == 0
+    (directory / "summary.json").unlink()  # pretend it was interrupted after its checkpoint
+    ckpt = directory / "checkpoint"
+    if damage == "flip-state":
+        state = next(ckpt.glob("state-*.msgpack"))
+        data = bytearray(state.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        state.write_bytes(bytes(data))
+    elif damage == "drop-buffer-manifest":
+        for name in ("manifest.json", "manifest.previous.json"):
+            (ckpt / "buffer" / name).unlink()
+    else:
+        meta = ckpt / "checkpoint.json"
+        meta.write_text(meta.read_text()[:40])
+    capsys.readouterr()
+    assert main(["train", *flags, "--resume"]) == 2
+    line = _error_line(capsys)
+    assert "checkpoint" in line or "buffer" in line
+    assert not (directory / "summary.json").exists()  # refused, not overwritten
