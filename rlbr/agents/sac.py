@@ -224,10 +224,13 @@ def update(
 
 
 @jax.jit
-def act(agent: SAC, obs: jax.Array, key: jax.Array) -> jax.Array:
-    """Sample a ~ pi(.|obs) in [-1, 1]^act_dim; obs may be one observation or a batch."""
+def act(agent: SAC, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Sample a ~ pi(.|obs) in [-1, 1]^act_dim (obs: one observation or a batch); returns the
+    action and the next key, split inside the same jitted call (an eager split per env step
+    would cost as much as the env step)."""
+    key, sample_key = jax.random.split(key)
     mean, log_std = agent.actor.apply(agent.actor_params, obs)
-    return sample_tanh_normal(mean, log_std, key)[0]
+    return sample_tanh_normal(mean, log_std, sample_key)[0], key
 
 
 @jax.jit

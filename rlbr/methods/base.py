@@ -48,8 +48,10 @@ class Method:
         return sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled, mirror.capacity,
                           num_updates, reward_scale=scale, reward_shift=shift)
 
-    def act(self, agent, obs: np.ndarray, key: jax.Array) -> np.ndarray:
-        return np.asarray(sac.act(agent, obs, key))
+    def act(self, agent, obs: np.ndarray, key: jax.Array) -> tuple[np.ndarray, jax.Array]:
+        """An exploration action and the next key."""
+        action, key = sac.act(agent, obs, key)
+        return np.asarray(action), key
 
     def act_deterministic(self, agent, obs: np.ndarray) -> np.ndarray:
         return np.asarray(sac.act_deterministic(agent, obs))

@@ -73,7 +73,7 @@ class RewardBagTransformer(nn.Module):
         attn_mask = causal[None, None] & token_mask[:, None, None, :]
         for _ in range(self.layers):
             x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
-        h = nn.LayerNorm()(x).reshape(batch, length, 2, d)[:, :, 1]  # the a_t tokens
+        h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)
 
         if self.bidirectional:
             q, k, v = jnp.split(nn.Dense(2 * d + 1)(h), [d, 2 * d], axis=-1)

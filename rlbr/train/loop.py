@@ -144,8 +144,7 @@ class Trainer:
         if self.step < c.start_steps:
             action = self.explore_rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
         else:
-            self.key, act_key = jax.random.split(self.key)
-            action = self.method.act(self.agent, self.obs, act_key)
+            action, self.key = self.method.act(self.agent, self.obs, self.key)
         self._store(action, *self.env.step(action))
 
     def _store(self, action, next_obs, reward, terminated, truncated, info) -> None:
