@@ -16,6 +16,7 @@ import gymnasium as gym
 import jax
 import numpy as np
 
+from rlbr.agents.sac import SACConfig
 from rlbr.train.config import TrainConfig
 
 
@@ -30,8 +31,8 @@ class BenchConfig:
     """Random steps stored before the loop is timed (so updates have data)."""
     repeats: int = 3
     """Timed blocks; the best (least disturbed) is reported."""
-    checkpoint: bool = True
-    """Also time one checkpoint write against the default checkpoint interval."""
+    what: tuple[str, ...] = ("env", "loop")
+    """env: raw vs bagged env steps; loop: SAC update bursts, the whole loop and a checkpoint."""
 
 
 def _best(fn, repeats: int) -> float:
@@ -53,43 +54,33 @@ def _stepper(env: gym.Env, actions: np.ndarray):
     return run
 
 
-def run_bench(bc: BenchConfig) -> dict[str, float]:
+def time_env(bc: BenchConfig) -> dict[str, float]:
+    """Raw vs bagged env steps on the same actions, interleaved so that machine noise hits both."""
     from rlbr.envs import make_env
-    from rlbr.train.loop import Trainer
 
-    raw = gym.make(bc.env) if not bc.env.startswith("dmc:") else make_env(bc.env, "dense")
     wrapped = make_env(bc.env, bags=bc.bags, seed=0)
+    raw = make_env(bc.env, "dense").unwrapped if bc.env.startswith("dmc:") else gym.make(bc.env)
     actions = np.random.default_rng(0).uniform(-1, 1, (bc.steps, *wrapped.action_space.shape))
-    actions = actions.astype(np.float32)
-    raw_actions = actions
-    if isinstance(raw.action_space, gym.spaces.Box) and not bc.env.startswith("dmc:"):
-        low, high = raw.action_space.low, raw.action_space.high
-        raw_actions = (low + (actions + 1) * 0.5 * (high - low)).astype(raw.action_space.dtype)
+    low, high = raw.action_space.low, raw.action_space.high  # raw takes its own action bounds
+    raw_actions = (low + (actions + 1) * 0.5 * (high - low)).astype(raw.action_space.dtype)
     t_raw = t_wrapped = np.inf
-    for _ in range(bc.repeats):  # interleaved so that machine noise hits both alike
+    for _ in range(bc.repeats):
         t_raw = min(t_raw, _best(_stepper(raw, raw_actions), 1))
-        t_wrapped = min(t_wrapped, _best(_stepper(wrapped, actions), 1))
+        t_wrapped = min(t_wrapped, _best(_stepper(wrapped, actions.astype(np.float32)), 1))
+    return {"raw_env_s": t_raw, "wrapped_env_s": t_wrapped}
+
+
+def time_loop(bc: BenchConfig) -> dict[str, float]:
+    """A burst of SAC updates, the whole loop and one incremental checkpoint, on one trainer."""
+    from rlbr.train.loop import Trainer
 
     config = TrainConfig(env=bc.env, bags=bc.bags, method=bc.method, steps=10**9,
                          start_steps=bc.warmup, no_progress=True, eval_every=10**9,
-                         log_every=10**9, checkpoint_every=10**9, buffer_size=10**6)
+                         log_every=10**9, checkpoint_every=10**9)
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(config, Path(tmp))
         trainer.obs, _ = trainer.env.reset(seed=0)
-        for _ in range(bc.warmup):
-            trainer._env_step()
-            trainer._on_step_done(None)
-        trainer._label()
-        trainer.mirror.sync(trainer.buffer)
-        n_updates = bc.steps * config.updates_per_step
-
-        def burst():
-            agent, metrics = trainer.method.update_agent(trainer.agent, trainer.mirror,
-                                                         trainer.buffer, int(n_updates))
-            jax.block_until_ready(metrics)
-
-        burst()  # compile
-        t_updates = _best(burst, bc.repeats)
+        trainer.session_start = time.perf_counter()
 
         def loop_block():
             for _ in range(bc.steps):
@@ -97,39 +88,59 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
                 trainer._on_step_done(None)
             jax.block_until_ready(trainer.agent)
 
-        loop_block()  # compile the per-step act and the burst shape
-        t_loop = _best(loop_block, bc.repeats)
-        t_ckpt = np.nan
-        if bc.checkpoint:
-            trainer.session_start = time.perf_counter()
-            trainer.save_checkpoint()  # the first write includes every full buffer block
-            for _ in range(bc.steps):
-                trainer._env_step()
-                trainer._on_step_done(None)
-            t_ckpt = _best(trainer.save_checkpoint, 1)
+        for _ in range(bc.warmup // bc.steps):
+            loop_block()
+        n_updates = int(bc.steps * config.updates_per_step)
 
+        def burst():
+            _, metrics = trainer.method.update_agent(trainer.agent, trainer.mirror, trainer.buffer,
+                                                     n_updates)
+            jax.block_until_ready(metrics)
+
+        burst()  # compile
+        loop_block()  # compile the per-step act and the loop's burst shape
+        t_updates = t_loop = np.inf
+        for _ in range(bc.repeats):  # interleaved, as for the env
+            t_updates = min(t_updates, _best(burst, 1))
+            t_loop = min(t_loop, _best(loop_block, 1))
+        trainer.save_checkpoint()  # the first write holds every full buffer block
+        loop_block()
+        t_ckpt = _best(trainer.save_checkpoint, 1)
+    return {"sac_updates_s": t_updates, "loop_s": t_loop, "checkpoint_s": t_ckpt,
+            "checkpoint_every": TrainConfig().checkpoint_every}
+
+
+def run_bench(bc: BenchConfig) -> dict[str, float]:
+    unknown = set(bc.what) - {"env", "loop"}
+    if unknown:
+        from rlbr.errors import RlbrError
+
+        raise RlbrError(f"rlbr bench: unknown --what {sorted(unknown)} (choose from env, loop)")
+    result = {}
+    if "env" in bc.what:
+        result |= time_env(bc)
+    if "loop" in bc.what:
+        result |= time_loop(bc)
     per_k = 1000 / bc.steps
-    result = {
-        "raw_env_ms_per_1k": 1e3 * t_raw * per_k,
-        "wrapped_env_ms_per_1k": 1e3 * t_wrapped * per_k,
-        "sac_updates_ms_per_1k": 1e3 * t_updates * per_k,
-        "loop_ms_per_1k": 1e3 * t_loop * per_k,
-        "wrapped_over_raw_speed": t_raw / t_wrapped,
-        "loop_over_env_plus_updates": t_loop / (t_wrapped + t_updates),
-        "checkpoint_s": t_ckpt,
-        "checkpoint_share_at_default_interval": t_ckpt / (t_loop * TrainConfig().checkpoint_every / bc.steps),
-    }
+    ms = {k: 1e3 * v * per_k for k, v in result.items() if k.endswith("_s") and k != "checkpoint_s"}
     print(f"rlbr bench: {bc.env} bags={bc.bags} method={bc.method} device={jax.devices()[0]} "
-          f"(best of {bc.repeats} blocks of {bc.steps} steps)")
-    print(f"  raw env step          {result['raw_env_ms_per_1k']:9.1f} ms / 1k steps")
-    print(f"  bagged env step       {result['wrapped_env_ms_per_1k']:9.1f} ms / 1k steps   "
-          f"speed {100 * result['wrapped_over_raw_speed']:.1f}% of raw")
-    print(f"  SAC updates           {result['sac_updates_ms_per_1k']:9.1f} ms / 1k updates "
-          f"(batch {config.sac.batch_size}, {config.sac.hidden_dims})")
-    print(f"  whole loop ({bc.method:8s}) {result['loop_ms_per_1k']:9.1f} ms / 1k steps   "
-          f"{result['loop_over_env_plus_updates']:.3f}x (env steps + updates)")
-    if bc.checkpoint:
-        print(f"  checkpoint write      {result['checkpoint_s'] * 1e3:9.1f} ms           "
-              f"{100 * result['checkpoint_share_at_default_interval']:.2f}% of run time every "
-              f"{TrainConfig().checkpoint_every} steps")
+          f"(best of {bc.repeats} interleaved blocks of {bc.steps} steps)")
+    if "env" in bc.what:
+        result["wrapped_over_raw_speed"] = result["raw_env_s"] / result["wrapped_env_s"]
+        print(f"  raw env step           {ms['raw_env_s']:9.1f} ms / 1k steps")
+        print(f"  bagged env step        {ms['wrapped_env_s']:9.1f} ms / 1k steps   "
+              f"speed {100 * result['wrapped_over_raw_speed']:.1f}% of raw")
+    if "loop" in bc.what:
+        sac = SACConfig()
+        print(f"  SAC updates            {ms['sac_updates_s']:9.1f} ms / 1k updates "
+              f"(batch {sac.batch_size}, {sac.hidden_dims})")
+        print(f"  whole loop ({bc.method})  {ms['loop_s']:9.1f} ms / 1k steps")
+        if "env" in bc.what:
+            result["loop_over_env_plus_updates"] = result["loop_s"] / (
+                result["wrapped_env_s"] + result["sac_updates_s"])
+            print(f"  loop / (env steps + updates)  {result['loop_over_env_plus_updates']:.3f}x")
+        share = result["checkpoint_s"] / (result["loop_s"] * result["checkpoint_every"] / bc.steps)
+        result["checkpoint_share"] = share
+        print(f"  checkpoint write       {1e3 * result['checkpoint_s']:9.1f} ms            "
+              f"{100 * share:.2f}% of run time at one every {result['checkpoint_every']} steps")
     return result

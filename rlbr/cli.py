@@ -1,4 +1,4 @@
-"""The `rlbr` command line: train, bench (sweep and report join them later).
+"""The `rlbr` command line: train, sweep, report, bench.
 
 Bad input ends in one line, `rlbr: error: ...`, and exit code 2; an interrupted run ends after its
 checkpoint with 128 + the signal number, as a shell would report it.
@@ -15,6 +15,8 @@ USAGE = """usage: rlbr COMMAND [options]
 
 commands:
   train   train one run (rlbr train --help)
+  sweep   run a grid of runs from a YAML spec, here or on SLURM (rlbr sweep --help)
+  report  tables and plots of run directories (rlbr report --help)
   bench   time the env, the buffer, SAC updates and the whole loop (rlbr bench --help)
 """
 
@@ -46,6 +48,18 @@ def cmd_train(args: list[str]) -> int:
     return 0
 
 
+def cmd_sweep(args: list[str]) -> int:
+    from rlbr.experiments.sweep import cmd_sweep as sweep
+
+    return sweep(args)
+
+
+def cmd_report(args: list[str]) -> int:
+    from rlbr.experiments.report import cmd_report as report
+
+    return report(args)
+
+
 def cmd_bench(args: list[str]) -> int:
     import tyro
 
@@ -55,7 +69,7 @@ def cmd_bench(args: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "bench": cmd_bench}
+COMMANDS = {"train": cmd_train, "sweep": cmd_sweep, "report": cmd_report, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -331,7 +331,6 @@ class RBT(Uniform):
             self._refresh(buffer)
         else:
             self._relabel(buffer, buffer.oldest, buffer.settled)
-            self.refresh_cursor = buffer.settled
         self.trained, self.last_train, self.fresh_cursor = True, env_step, buffer.settled
         self.metrics = {**metrics, **held_out}
         return self.metrics

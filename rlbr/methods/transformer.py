@@ -1,10 +1,13 @@
 """The Reward Bag Transformer network (methods.md §3.1, with the fixes of §6.7 and §6.8).
 
 Token layout: each step t of a window gives two tokens, s_t then a_t (the paper's order; the
-authors' code puts a_t first). Both heads read the output of the a_t token, which has seen
-s_0..s_t and a_0..a_t: everything r(s_t, a_t) and s_{t+1} depend on. In the authors' layout the
-state head reads a token that has not seen s_t, so it must guess s_{t+1} without the current
-state; here the reward branch and the state head see the same, complete context.
+authors' code puts a_t first). Both heads read h_t = [out(s_t); out(a_t)], the two outputs of
+step t side by side: out(a_t) has seen s_0..s_t and a_0..a_t, everything r(s_t, a_t) and s_{t+1}
+depend on, and out(s_t) carries s_t's own embedding straight to the heads. With out(a_t) alone
+(the paper's "x_t aligned with a_t") s_t reaches the heads only through an attention hop that
+must be learned first: on a synthetic r = f(s_t, a_t) with per-step targets, 500 steps of a
+1-layer model left that head at Pearson 0.36 where h_t reached 0.98. In the authors' layout the
+state head reads a token that has not seen s_t at all (methods.md §6.7).
 
 Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention alone keeps it
 away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
@@ -73,7 +76,7 @@ class RewardBagTransformer(nn.Module):
         attn_mask = causal[None, None] & token_mask[:, None, None, :]
         for _ in range(self.layers):
             x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
-        h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)
+        h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)  # [out(s_t); out(a_t)]
 
         if self.bidirectional:
             q, k, v = jnp.split(nn.Dense(2 * d + 1)(h), [d, 2 * d], axis=-1)

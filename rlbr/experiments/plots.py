@@ -1,0 +1,193 @@
+"""The paper's figures from gathered runs (report.py): PNGs readable at a glance.
+
+- `curves-<env>.png`: learning curves, one panel per bag setting, mean and std band over seeds;
+- `bag-length.png`: final return against the bag length, for fixed:L and traj runs;
+- `ablation.png`: bars of the RBT variants (rbt, rbt-nobidir, rbt-nostate, rbt-none);
+- `redistribution-<run>.png`: r̂ against the hidden step reward along one episode.
+
+The redistribution plot reads `redistribution.npz` from a run directory, which a learned method
+may write (at the end of a run, say) for one evaluation episode:
+    step_reward  (T,)   the hidden step reward r_t of each episode step
+    predicted    (T,)   the method's r̂_t for the same steps
+    bags         (K, 3) each bag's start, end (inclusive episode steps) and reward R(B)
+    env_step     ()     optional: the training step the model had reached
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rlbr.experiments.report import RunRecord, Table  # noqa: E402
+
+RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
+
+
+def _safe(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-." else "_" for ch in text)
+
+
+def _colors(table: Table) -> dict[str, str]:
+    """One colour per column, the same in every figure."""
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    return {column: cycle[i % len(cycle)] for i, column in enumerate(table.columns)}
+
+
+def _grid(n: int, width: float = 4.5, height: float = 3.4):
+    cols = min(n, 4)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat[:n])
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_all(table: Table, out_dir: Path) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    colors = _colors(table)
+    return [*learning_curves(table, out_dir, colors), *bag_length(table, out_dir, colors),
+            *ablation(table, out_dir, colors), *redistribution(table.records, out_dir)]
+
+
+def _mean_curve(group: list[RunRecord]):
+    """Mean and std over runs at the evaluation steps they all have."""
+    curves = [r.curve for r in group if r.curve is not None]
+    if not curves:
+        return None
+    steps = curves[0][0]
+    for s, _ in curves[1:]:
+        steps = np.intersect1d(steps, s)
+    if not len(steps):
+        return None
+    values = np.stack([v[np.searchsorted(s, steps)] for s, v in curves])
+    return steps, values.mean(0), values.std(0), len(curves)
+
+
+def learning_curves(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path]:
+    paths = []
+    for env in dict.fromkeys(row[0] for row in table.rows):
+        rows = [row for row in table.rows if row[0] == env]
+        fig, axes = _grid(len(rows))
+        for ax, row in zip(axes, rows):
+            for column in table.columns:
+                group = [r for r in table.records if r.row == row and r.label == column]
+                curve = _mean_curve(group)
+                if curve is None:
+                    continue
+                steps, mean, std, n = curve
+                ax.plot(steps, mean, color=colors[column], label=f"{column} ({n} seeds)")
+                ax.fill_between(steps, mean - std, mean + std, color=colors[column], alpha=0.2)
+            ax.set_title(f"bags: {row[1]}")
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("evaluation return")
+            ax.grid(alpha=0.3)
+            if ax.lines:
+                ax.legend(fontsize="small")
+        fig.suptitle(f"{env}: learning curves (mean ± std over seeds)")
+        paths.append(_save(fig, out_dir / f"curves-{_safe(env)}.png"))
+    return paths
+
+
+def _bag_length(bags: str) -> float | None:
+    """L of fixed:L; traj sorts last."""
+    if bags == "traj":
+        return math.inf
+    if bags.startswith("fixed:") and bags[6:].isdigit():
+        return int(bags[6:])
+    return None
+
+
+def bag_length(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path]:
+    envs = {}
+    for env, bags in table.rows:
+        if _bag_length(bags) is not None:
+            envs.setdefault(env, []).append(bags)
+    envs = {env: sorted(b, key=_bag_length) for env, b in envs.items() if len(b) >= 2}
+    if not envs:
+        return []
+    fig, axes = _grid(len(envs))
+    for ax, (env, settings) in zip(axes, envs.items()):
+        x = np.arange(len(settings))
+        for column in table.columns:
+            cells = [table.cells.get(((env, b), column)) for b in settings]
+            points = [(i, c.mean, c.std) for i, c in zip(x, cells) if c is not None and c.finals]
+            if points:
+                i, mean, std = map(np.array, zip(*points))
+                ax.errorbar(i, mean, yerr=std, marker="o", capsize=3, color=colors[column],
+                            label=column)
+        ax.set_xticks(x, [b.removeprefix("fixed:") for b in settings])
+        ax.set_title(env)
+        ax.set_xlabel("bag length (traj: one bag per episode)")
+        ax.set_ylabel("final evaluation return")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize="small")
+    fig.suptitle("Final return vs bag length (mean ± std over seeds)")
+    return [_save(fig, out_dir / "bag-length.png")]
+
+
+def ablation(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path]:
+    variants = [c for c in table.columns if c.split(" ")[0] in RBT_VARIANTS]
+    rows = [row for row in table.rows
+            if sum(bool(table.cells.get((row, c)) and table.cells[row, c].finals) for c in variants) >= 2]
+    if not rows:
+        return []
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(rows) * len(variants) / 2), 4.0))
+    width = 0.8 / len(variants)
+    for k, column in enumerate(variants):
+        cells = [table.cells.get((row, column)) for row in rows]
+        points = [(i, c.mean, c.std) for i, c in enumerate(cells) if c is not None and c.finals]
+        if points:
+            i, mean, std = map(np.array, zip(*points))
+            ax.bar(i + (k - (len(variants) - 1) / 2) * width, mean, width, yerr=std, capsize=3,
+                   color=colors[column], label=column)
+    ax.set_xticks(np.arange(len(rows)), [f"{env}\n{bags}" for env, bags in rows])
+    ax.set_ylabel("final evaluation return")
+    ax.set_title("RBT ablation: full model vs without bidirectional attention / next-state "
+                 "prediction / both (mean ± std over seeds)", fontsize="medium")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize="small")
+    return [_save(fig, out_dir / "ablation.png")]
+
+
+def redistribution(records: list[RunRecord], out_dir: Path) -> list[Path]:
+    paths = []
+    for record in records:
+        source = record.dir / "redistribution.npz"
+        if not source.exists():
+            continue
+        data = np.load(source)
+        true, predicted = data["step_reward"], data["predicted"]
+        fig, ax = plt.subplots(figsize=(12, 4))
+        for k, (start, end, reward) in enumerate(np.asarray(data["bags"], dtype=float)):
+            if k % 2 == 0:
+                ax.axvspan(start - 0.5, end + 0.5, color="0.92", lw=0)
+            ax.hlines(reward / (end - start + 1), start - 0.5, end + 0.5, color="0.45",
+                      label="bag reward R(B)/|B|" if k == 0 else None)
+        steps = np.arange(len(true))
+        ax.plot(steps, true, color="black", lw=1, label="hidden step reward $r_t$")
+        ax.plot(steps, predicted, color="tab:red", lw=1, label=r"predicted $\hat r_t$")
+        c = record.config
+        at = f" at step {int(data['env_step'])}" if "env_step" in data else ""
+        ax.set_title(f"Reward redistribution: {record.label} on {c['env']}, bags {c['bags']}, "
+                     f"seed {c['seed']}{at} (one episode; shading marks bags)")
+        ax.set_xlabel("episode step")
+        ax.set_ylabel("reward")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small", loc="upper right")
+        name = _safe(f"{c['env']}-{c['bags']}-{record.label}-seed{c['seed']}")
+        paths.append(_save(fig, out_dir / f"redistribution-{name}.png"))
+    return paths

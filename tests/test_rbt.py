@@ -1,0 +1,296 @@
+"""RBT: whole-bag loss, inert padding, bidirectional context, learning a known reward, relabelling,
+the training schedule, checkpoint round-trips and the three ablations.
+
+Every test uses one tiny model (TINY) and windows of 20 steps, so they share compilations."""
+
+import copy
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import serialization
+
+from rlbr.bags import BagCutter, parse_bags
+from rlbr.buffer import ReplayBuffer
+from rlbr.errors import RlbrError
+from rlbr.methods import rbt
+from rlbr.methods.rbt import RBT, RBTConfig, RBTLearner, RBTNoBidir, RBTNone, RBTNoState
+
+OBS, ACT, W = 4, 2, 20
+TINY = RBTConfig(layers=1, width=16, heads=2, mlp_ratio=2, dropout=0.0, lr=3e-3, warmup_steps=20,
+                 batch_size=8, min_window=W, pretrain_steps=300, train_steps=25, train_every=100,
+                 refresh_every=400, relabel_batch=8)
+VARIANTS = (RBT, RBTNoBidir, RBTNoState, RBTNone)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The fields of TrainConfig that RBT reads."""
+
+    bags: str = "fixed:5"
+    seed: int = 0
+    rbt: RBTConfig = TINY
+
+
+def true_reward(obs, action):
+    """A known step reward of the state and action, with an interaction term."""
+    return obs[0] - abs(obs[1]) - 0.5 * action[0] ** 2 + obs[2] * action[1]
+
+
+def fill(buf, episodes, length, spec="fixed:5", seed=0):
+    """Episodes of i.i.d. states and actions, stored as the training loop stores them (bags as
+    they close, settled as the cutter says), so a bag's step rewards are independent."""
+    rng = np.random.default_rng(seed)
+    spec = parse_bags(spec)
+    for k in range(episodes):
+        episode = int(buf.episode[(buf.total - 1) % buf.capacity]) + 1 if buf.total else 0
+        cutter, start = BagCutter(spec, seed, episode), buf.total
+        for t in range(length):
+            obs, action = rng.normal(size=OBS), rng.uniform(-1, 1, ACT)
+            r, last = float(true_reward(obs, action)), t == length - 1
+            buf.add(obs, action, rng.normal(size=OBS), r, False, last, episode, t)
+            for bag in cutter.step(r, last):
+                buf.add_bag(start + bag.start, start + bag.end, bag.reward)
+            buf.mark_settled(start + cutter.settled)
+    return buf
+
+
+def make(cls=RBT, bags="fixed:5", seed=0):
+    return cls(Config(bags=bags, seed=seed), OBS, ACT)
+
+
+@jax.jit
+def eval_loss(learner, batch):
+    return rbt.loss_fn(learner.params, learner, batch, learner.key, deterministic=True)
+
+
+def r_hat(learner, w):
+    return np.asarray(rbt.predict(learner, w.obs, w.action, w.timestep, w.mask))
+
+
+def leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+# --------------------------------------------------------------------- the loss
+
+
+def test_bag_sums_match_direct_sums():
+    rng = np.random.default_rng(0)
+    reward, mask = rng.normal(size=(3, 9)), np.arange(9) < np.array([[9], [6], [2]])
+    lo = np.array([[0, 2, 4], [1, 3, 0], [0, 1, 0]])
+    hi = np.array([[3, 5, 8], [4, 5, 0], [0, 1, 0]])  # overlapping bags, a one-step bag
+    sums = np.asarray(rbt.bag_sums(jnp.asarray(reward), mask, lo, hi))
+    direct = [[(reward[b] * mask[b])[lo[b, k]:hi[b, k] + 1].sum() for k in range(3)] for b in range(3)]
+    np.testing.assert_allclose(sums, direct, rtol=1e-5, atol=1e-6)
+
+
+def test_loss_uses_whole_bags_and_never_step_rewards():
+    """Overlapping bags and gaps: the loss equals a reference over the bags lying wholly inside
+    each window (partial bags at the edges excluded), and rewriting every hidden step reward
+    while keeping the bag rewards leaves it unchanged."""
+    spec = "arbitrary:3-7:-2..2"
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
+    learner = make(bags=spec).learner
+    w = buf.sample_windows(np.random.default_rng(1), 16, W)
+    loss, aux = eval_loss(learner, rbt.as_batch(w))
+
+    table, r = buf.bags(), r_hat(learner, w)
+    errors, partial = [], 0
+    for b in range(len(w.index)):
+        first, n = w.index[b, 0], w.mask[b].sum()
+        inside = (table.start >= first) & (table.end < first + n)
+        partial += ((table.start < first + n) & (table.end >= first) & ~inside).sum()
+        for s, e, reward in zip(table.start[inside], table.end[inside], table.reward[inside]):
+            errors.append((r[b, s - first:e - first + 1].sum() - reward) ** 2)
+    assert partial > 0, "the windows should cut some bags, or this test proves nothing"
+    np.testing.assert_allclose(aux["rbt_bag_loss"], np.mean(errors), rtol=1e-5)
+
+    buf.step_reward[:] = np.random.default_rng(2).normal(size=buf.capacity) * 100
+    again = buf.sample_windows(np.random.default_rng(1), 16, W)
+    assert eval_loss(learner, rbt.as_batch(again))[0] == loss
+
+
+def test_padding_is_inert():
+    """Windows of 13-step episodes in 20-step windows: whatever the padded positions hold, the
+    real positions' r̂ and the loss do not change."""
+    buf = fill(ReplayBuffer(1000, OBS, ACT), 10, 13)
+    w = buf.sample_windows(np.random.default_rng(0), 8, W)
+    assert not w.mask.all()
+    pad = ~w.mask
+    rng = np.random.default_rng(1)
+    noisy = dataclasses.replace(
+        w, obs=np.where(pad[..., None], rng.normal(size=w.obs.shape) * 50, w.obs).astype(np.float32),
+        action=np.where(pad[..., None], 9.0, w.action).astype(np.float32),
+        next_obs=np.where(pad[..., None], -7.0, w.next_obs).astype(np.float32),
+        timestep=np.where(pad, 999, w.timestep).astype(np.int32))
+    for cls in (RBT, RBTNoBidir):
+        learner = make(cls).learner
+        np.testing.assert_allclose(r_hat(learner, noisy)[w.mask], r_hat(learner, w)[w.mask],
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(eval_loss(learner, rbt.as_batch(noisy))[0],
+                                   eval_loss(learner, rbt.as_batch(w))[0], rtol=1e-5)
+
+
+def test_bidirectional_layer_sees_the_future():
+    """Perturb the last real step: with the bidirectional layer every earlier r̂ moves; with the
+    MLP head (rbt-nobidir) only causal context exists, so earlier r̂ stay exactly the same."""
+    buf = fill(ReplayBuffer(1000, OBS, ACT), 4, 40)
+    w = buf.sample_windows(np.random.default_rng(0), 8, W)
+    assert w.mask.all()
+    moved = dataclasses.replace(w, obs=w.obs.copy())
+    moved.obs[:, -1] += 3.0
+    for cls, sees_future in ((RBT, True), (RBTNoBidir, False)):
+        learner = make(cls).learner
+        before, after = r_hat(learner, w), r_hat(learner, moved)
+        assert (np.abs(after[:, :-1] - before[:, :-1]).min() > 1e-6) == sees_future
+        assert (np.abs(after[:, :-1] - before[:, :-1]).max() == 0) != sees_future
+        assert np.abs(after[:, -1] - before[:, -1]).min() > 1e-6
+
+
+# --------------------------------------------------------------------- learning
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """RBT pre-trained (300 steps) on 400 episodes of 20 steps with bags of 5, labels written."""
+    buf = fill(ReplayBuffer(10_000, OBS, ACT), 400, 20)
+    method = make()
+    metrics = method.update(buf, jax.random.PRNGKey(0), 1000)
+    return method, buf, metrics
+
+
+def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(trained):
+    """On the training bags, per-bag sums of r̂ match the bag rewards; on held-out episodes,
+    r̂ correlates with the hidden step reward far better than the uniform share does (measured:
+    r about 0.8 against 0.45; bag-sum error about 0.2 of the mean |R(B)|)."""
+    method, buf, metrics = trained
+    assert method.learner.step == TINY.pretrain_steps
+    train = rbt.recovery(method.learner, buf, buf.oldest, buf.settled, method.window)
+    mean_bag = np.abs(buf.bags().reward).mean()
+    assert train["recovery_bag_error"] < 0.3 * mean_bag, (train, mean_bag)
+
+    held_out = fill(ReplayBuffer(1000, OBS, ACT), 40, 20, seed=1)
+    test = rbt.recovery(method.learner, held_out, 0, held_out.settled, method.window)
+    print(f"held-out Pearson r: rbt {test['recovery_pearson']:.3f}, "
+          f"uniform {test['recovery_pearson_uniform']:.3f}; bag-sum error "
+          f"{test['recovery_bag_error']:.3f} vs mean |R(B)| {mean_bag:.3f}")
+    assert test["recovery_pearson"] > 0.6
+    assert test["recovery_pearson"] > test["recovery_pearson_uniform"] + 0.2
+    assert 0.3 < test["recovery_pearson_uniform"] < 0.6  # about 1/sqrt(5): i.i.d. steps
+
+
+def test_first_update_writes_model_rewards_everywhere(trained):
+    method, buf, _ = trained
+    windows, output = buf.tile_windows(buf.oldest, buf.settled, method.window)
+    np.testing.assert_allclose(buf.reward[buf.rows(windows.index[output])],
+                               r_hat(method.learner, windows)[output], rtol=1e-5, atol=1e-6)
+
+
+def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkeypatch):
+    method, buf, _ = trained
+    buf = copy.deepcopy(buf)
+    fill(buf, 200, 20, seed=3)  # wraps the ring: oldest > 0
+    assert buf.oldest > 0
+    written, calls = [], []
+    write, predict = buf.write_rewards, rbt.predict
+    monkeypatch.setattr(buf, "write_rewards", lambda idx, v: (written.append(idx), write(idx, v)))
+    monkeypatch.setattr(rbt, "predict", lambda *a: (calls.append(a[-1]), predict(*a))[1])
+    n = rbt.relabel(method.learner, buf, buf.oldest, buf.settled, W, batch=8)
+    windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
+    idx = np.concatenate(written)
+    assert n == len(idx) == buf.settled - buf.oldest
+    np.testing.assert_array_equal(np.sort(idx), np.arange(buf.oldest, buf.settled))
+    real = sum(int(m.any(axis=1).sum()) for m in calls)
+    assert real == len(windows.index) and len(calls) == -(-len(windows.index) // 8)
+    assert all(m.shape == (8, W) for m in calls)
+
+
+def test_label_is_uniform_until_trained_then_the_model():
+    buf = fill(ReplayBuffer(1000, OBS, ACT), 8, 20)
+    method = make()
+    method.label(buf, buf.bags(), 0, buf.settled)
+    table = buf.bags()
+    idx, seg = buf.bag_steps(table.id)
+    np.testing.assert_allclose(buf.reward[buf.rows(idx)],
+                               (table.reward / (table.end - table.start + 1))[seg], rtol=1e-6)
+    method.trained = True
+    lo, first_bag = buf.settled, buf.bags_total
+    fill(buf, 2, 20, seed=5)
+    before = buf.reward.copy()
+    method.label(buf, buf.bags(first_bag), lo, buf.settled)
+    windows, output = buf.tile_windows(lo, buf.settled, method.window)
+    np.testing.assert_allclose(buf.reward[buf.rows(windows.index[output])],
+                               r_hat(method.learner, windows)[output], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(buf.reward[:lo], before[:lo])
+
+
+def test_schedule_and_state_dict_round_trip(trained):
+    """Rounds come every train_every env steps with train_steps gradient steps, and relabel the
+    new steps plus a refresh slice; a restored method predicts and updates identically."""
+    method, buf, _ = trained
+    method, buf = copy.deepcopy(method), copy.deepcopy(buf)
+    assert method.update(buf, jax.random.PRNGKey(1), 1050) is method.metrics  # too soon
+    assert method.learner.step == TINY.pretrain_steps
+    lo, first_bag = buf.settled, buf.bags_total
+    fill(buf, 5, 20, seed=7)
+    before = buf.reward.copy()
+    method.label(buf, buf.bags(first_bag), lo, buf.settled)
+    metrics = method.update(buf, jax.random.PRNGKey(2), 1100)
+    assert method.learner.step == TINY.pretrain_steps + TINY.train_steps
+    assert np.isfinite(metrics["recovery_pearson"])  # held out: the 100 new steps
+    changed = np.flatnonzero(buf.reward != before)
+    slice_ = -(-buf.size * TINY.train_every // TINY.refresh_every)
+    assert method.refresh_cursor == slice_  # the sweep began at the oldest step
+    assert set(range(lo, buf.settled)) <= set(changed) <= set(range(slice_)) | set(range(lo, buf.settled))
+
+    blob = serialization.msgpack_serialize(jax.device_get(method.state_dict()))
+    restored = make(seed=1)
+    restored.load_state_dict(serialization.msgpack_restore(blob))
+    assert leaves_equal(restored.learner, method.learner)
+    w = buf.sample_windows(np.random.default_rng(0), 8, W)
+    np.testing.assert_array_equal(r_hat(restored.learner, w), r_hat(method.learner, w))
+    fill(buf, 5, 20, seed=8)
+    twin = copy.deepcopy(buf)
+    a = method.update(buf, jax.random.PRNGKey(3), 1200)
+    b = restored.update(twin, jax.random.PRNGKey(3), 1200)
+    assert a == b and leaves_equal(restored.learner, method.learner)
+    np.testing.assert_array_equal(buf.reward, twin.reward)
+    assert restored.refresh_cursor == method.refresh_cursor
+
+
+@pytest.mark.parametrize("cls", VARIANTS[1:], ids=lambda c: c.name)
+def test_ablations_train_end_to_end(cls):
+    """Each ablation pre-trains and relabels; without the state head there is no state loss."""
+    buf = fill(ReplayBuffer(4000, OBS, ACT), 100, 20)
+    method = make(cls)
+    metrics = method.update(buf, jax.random.PRNGKey(0), 1000)
+    assert method.learner.step == TINY.pretrain_steps
+    assert metrics["rbt_bag_loss"] < np.square(buf.bags().reward).mean()
+    assert (metrics["rbt_state_loss"] == 0) == (not cls.state_head)
+    w = buf.sample_windows(np.random.default_rng(0), 8, W)
+    if not cls.state_head:
+        shifted = dataclasses.replace(w, next_obs=w.next_obs + 5)
+        assert eval_loss(method.learner, rbt.as_batch(shifted))[0] == \
+            eval_loss(method.learner, rbt.as_batch(w))[0]
+
+
+# --------------------------------------------------------------------- windows
+
+
+def test_window_length_follows_the_protocol():
+    assert make(bags="fixed:5").window == W
+    assert make(bags="fixed:100").window == 100
+    assert make(bags="range:10-70").window == 70
+    assert make(bags="arbitrary:5-30:-3..3").window == 30
+    method = make(bags="traj")
+    assert method.window == W
+    method._fit_window(45)
+    assert method.window == 60  # grown in multiples of min_window
+    method._fit_window(30)
+    assert method.window == 60  # never shrinks
+    with pytest.raises(RlbrError, match="max_episode_steps"):
+        method._fit_window(TINY.max_episode_steps + 1)
