@@ -191,6 +191,21 @@ def update_step(agent: SAC, batch: dict[str, jax.Array]) -> tuple[SAC, dict[str,
     return agent, metrics
 
 
+def sample_batch(
+    key: jax.Array,
+    data: dict[str, jax.Array],
+    oldest: int | jax.Array,
+    settled: int | jax.Array,
+    capacity: int | jax.Array,
+    batch_size: int,
+) -> dict[str, jax.Array]:
+    """A uniform batch (BATCH_KEYS) of the ring rows oldest..settled-1, drawn inside jit: shared
+    by `update` and the methods that run their own scan around `update_step`."""
+    offsets = jax.random.randint(key, (batch_size,), 0, settled - oldest)
+    rows = (oldest + offsets) % capacity
+    return {k: data[k][rows] for k in BATCH_KEYS}
+
+
 @functools.partial(jax.jit, static_argnames="num_updates")
 def update(
     agent: SAC,
@@ -213,9 +228,7 @@ def update(
 
     def body(agent: SAC, _):
         key, batch_key = jax.random.split(agent.key)
-        offsets = jax.random.randint(batch_key, (agent.config.batch_size,), 0, settled - oldest)
-        rows = (oldest + offsets) % capacity
-        batch = {k: data[k][rows] for k in BATCH_KEYS}
+        batch = sample_batch(batch_key, data, oldest, settled, capacity, agent.config.batch_size)
         batch["reward"] = reward_scale * batch["reward"] + reward_shift
         return update_step(agent.replace(key=key), batch)
 

@@ -6,6 +6,7 @@
 | sac       | simple.py | R(B) on the bag's last step, 0 elsewhere             |
 | uniform   | simple.py | R(B)/|B| on every step of the bag                    |
 | ircr      | ircr.py   | R(B) on every step, min-max normalised (RLBR's IRCR) |
+| rrd       | rrd.py    | r̂(s, a, s') of a randomized-return-decomposition MLP  |
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from __future__ import annotations
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method
 from rlbr.methods.ircr import IRCR
+from rlbr.methods.rrd import RRD
 from rlbr.methods.simple import BagEnd, Oracle, Uniform
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (Oracle, BagEnd, Uniform, IRCR)}
+METHODS: dict[str, type[Method]] = {m.name: m for m in (Oracle, BagEnd, Uniform, IRCR, RRD)}
 
 
 def make_method(config, obs_dim: int, act_dim: int) -> Method:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from rlbr.agents.sac import SACConfig
+from rlbr.methods.rrd import RRDConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +44,7 @@ class TrainConfig:
     """Environment steps between checkpoints (one is also written on SIGTERM/SIGINT and at the end)."""
     buffer_size: int = 1_000_000
     sac: SACConfig = SACConfig()
+    rrd: RRDConfig = RRDConfig()
 
 
 PROFILES = {
@@ -59,3 +61,20 @@ def apply_profile(config: TrainConfig, profile: str) -> TrainConfig:
     if profile not in PROFILES:
         raise RlbrError(f"unknown profile {profile!r} (choose from {', '.join(PROFILES)})")
     return dataclasses.replace(config, profile=profile, **PROFILES[profile])
+
+
+def config_from_dict(cls, values: dict):
+    """Rebuild a (nested) config dataclass from its `dataclasses.asdict` form, e.g. spec.json;
+    JSON lists become the tuples the fields are typed with."""
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        if field.name not in values:
+            continue
+        value = values[field.name]
+        default = field.default
+        if dataclasses.is_dataclass(default):
+            value = config_from_dict(type(default), value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[field.name] = value
+    return cls(**kwargs)

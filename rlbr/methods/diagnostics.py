@@ -1,0 +1,39 @@
+"""Reward-recovery diagnostics for any learned per-step reward r̂ (issue 5, item 6).
+
+Two numbers say how well a model redistributes bag rewards: the Pearson correlation of r̂ with
+the hidden step reward (does it find *where* the reward is?) and the mean absolute error of its
+bag sums, |Σ_{t∈B} r̂_t − R(B)| (does it keep the bag totals it was trained on?). They take plain
+arrays, so a method's training loop and an offline benchmark compute them the same way. The
+hidden step reward is an input here only: no training code reads it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rlbr.buffer import BagTable
+
+RECOVERY_METRICS = ("recovery_pearson", "recovery_bag_error")
+
+
+def pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson correlation; nan when either side is constant or there are < 2 points."""
+    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def recovery(predicted: np.ndarray, step_reward: np.ndarray, bags: BagTable,
+             lo: int) -> dict[str, float]:
+    """Score r̂ on the consecutive absolute steps lo, lo+1, ... (`predicted` and `step_reward`
+    are aligned with them): Pearson r over every step, gap steps included, and the mean
+    |Σ_B r̂ − R(B)| over the bags of `bags` lying wholly inside those steps (nan if none)."""
+    n = len(predicted)
+    inside = (bags.start >= lo) & (bags.end < lo + n)
+    cumsum = np.concatenate([[0.0], np.cumsum(predicted, dtype=np.float64)])
+    sums = cumsum[bags.end[inside] - lo + 1] - cumsum[bags.start[inside] - lo]
+    errors = np.abs(sums - bags.reward[inside])
+    return {"recovery_pearson": pearson(predicted, step_reward),
+            "recovery_bag_error": float(errors.mean()) if errors.size else math.nan}

@@ -1,0 +1,304 @@
+"""RRD, randomized return decomposition (Ren et al. 2022; methods.md §7.2), each bag a trajectory.
+
+An MLP reward model r̂(s, a, s') is trained so that the mean of r̂ over K steps drawn from a bag
+matches the bag's mean reward: per bag, (mean_{t∈I} r̂_t − R(B)/|B|)², averaged over the bags of
+a step (RLBR: "each reward bag treated as an individual trajectory"). SAC then trains on r̂
+computed on the fly for every batch it samples, as the RRD code does: nothing is written to the
+buffer, so `label` stays a no-op and the buffer's reward column is never read.
+
+Choices, with sources ([C] RRD code, github.com/Stilwell-Git/Randomized-Return-Decomposition;
+[P] the RLBR paper; [I] ours):
+- input concat(s, a, s − s'): [C]'s sign (s minus the next state), Xavier-uniform kernels, zero
+  biases, linear output;
+- only settled live bags (end < settled) are targets, so a partial bag never is; a bag is drawn
+  with probability ∝ |B| by default, [C]'s effect of picking a trajectory through a random
+  transition ([I] for bags, which may overlap or leave gaps), or uniformly;
+- the K indices of a bag are distinct when K <= |B| and i.i.d. when K > |B| ([C]); a step in two
+  overlapping bags can be drawn for both, gap steps get r̂ and never a target;
+- the reward steps of a burst run in `update`, before the loop's SAC burst, and as many of them
+  as SAC updates ([C] fuses one reward step into every critic step). So a whole SAC burst sees
+  the reward model as it is after this burst's reward steps, where in [C] each critic step sees
+  it one reward step older: a lag of at most one burst (`update_every` env steps) [I];
+- SAC itself is rlbr's JaxRL SAC (methods.md §7.2 recommends the port), not [C]'s variant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization, struct
+
+from rlbr.agents import sac
+from rlbr.buffer import BagTable, ReplayBuffer
+from rlbr.errors import RlbrError
+from rlbr.methods.base import Method
+from rlbr.methods.diagnostics import RECOVERY_METRICS, recovery
+
+INIT_STREAM = 6
+"""Folded into the run seed for the reward model's initial key, apart from the agent's key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RRDConfig:
+    """RRD hyper-parameters; both profiles use these defaults, which are the RRD code's.
+    Sources: [C] RRD code (common.py, rrd.py, rrd_buffer.py), [I] ours."""
+
+    hidden_dims: tuple[int, ...] = (256, 256)
+    """Reward MLP hidden layers, ReLU ([C])."""
+    lr: float = 3e-4
+    """Adam learning rate ([C] r_lr)."""
+    sample_size: int = 64
+    """K, steps drawn per bag ([C] rrd_sample_size)."""
+    bags_per_step: int = 4
+    """Bags per gradient step ([C] rrd_batch_size / rrd_sample_size = 256 / 64)."""
+    length_weighted: bool = True
+    """Draw bags with probability ∝ |B| ([C], through a random transition), else uniformly."""
+    bias_correction: bool = False
+    """Subtract coef·Var̂_I(r̂)/K from each bag's loss ([C] rrd_bias_correction, off by default);
+    coef = 1 − K/|B| for distinct indices, 1 for i.i.d. ones (see `variance_coef`)."""
+    updates_per_agent_update: float = 1.0
+    """Reward-model steps per SAC update in a burst ([C]: one per critic step)."""
+    scan_steps: int = 100
+    """Most gradient steps per device call; bounds the host batch ([I])."""
+    recovery_every: int = 1000
+    """Env steps between reward-recovery diagnostics ([I])."""
+    recovery_steps: int = 5000
+    """The diagnostic scores the latest settled steps, this many ([I])."""
+
+
+# --------------------------------------------------------------------- learner (pure JAX)
+
+
+class RewardNet(nn.Module):
+    """r̂(s, a, s') as an MLP on concat(s, a, s − s') ([C]'s sign and Xavier init)."""
+
+    hidden_dims: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action, obs - next_obs], axis=-1)
+        dense = functools.partial(nn.Dense, kernel_init=nn.initializers.xavier_uniform())
+        for features in self.hidden_dims:
+            x = nn.relu(dense(features)(x))
+        return dense(1)(x)[..., 0]
+
+
+class RRDLearner(struct.PyTreeNode):
+    """The reward model's training state; build it with `RRDLearner.create`. It holds no PRNG
+    key: its only randomness is the bag sampling, done in numpy from the key `update` gets."""
+
+    params: Any
+    opt_state: optax.OptState
+    step: jax.Array
+    net: RewardNet = struct.field(pytree_node=False)
+    config: RRDConfig = struct.field(pytree_node=False)
+
+    @classmethod
+    @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
+    def create(cls, key: jax.Array, obs_dim: int, act_dim: int, config: RRDConfig) -> RRDLearner:
+        net = RewardNet(config.hidden_dims)
+        obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+        params = net.init(key, obs, action, obs)
+        learner = cls(params=params, opt_state=None, step=jnp.zeros((), jnp.int32), net=net,
+                      config=config)
+        return learner.replace(opt_state=learner.tx.init(params))
+
+    # Rebuilt from the config, not stored: optax closures compare by identity (see sac.SAC).
+    @property
+    def tx(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.lr)
+
+
+def bag_loss(predicted: jax.Array, target: jax.Array, var_coef: jax.Array,
+             bias_correction: bool) -> tuple[jax.Array, jax.Array]:
+    """RRD's loss on r̂ of K drawn steps per bag, (..., K), against R(B)/|B|, (...): the mean
+    over bags of (mean_I r̂ − R(B)/|B|)², minus, with `bias_correction`, the mean of
+    var_coef · Var̂_I(r̂) / K (sample variance, ddof 1), the estimate of the variance that the
+    sampled mean adds to the squared error. Returns (loss, uncorrected squared error)."""
+    error = jnp.square(predicted.mean(-1) - target).mean()
+    if not bias_correction:
+        return error, error
+    k = predicted.shape[-1]
+    return error - (var_coef * predicted.var(-1, ddof=1)).mean() / k, error
+
+
+def loss_fn(params, learner: RRDLearner, batch: dict) -> tuple[jax.Array, jax.Array]:
+    predicted = learner.net.apply(params, batch["obs"], batch["action"], batch["next_obs"])
+    return bag_loss(predicted, batch["target"], batch["var_coef"], learner.config.bias_correction)
+
+
+def update_step(learner: RRDLearner, batch: dict) -> tuple[RRDLearner, dict]:
+    grads, error = jax.grad(loss_fn, has_aux=True)(learner.params, learner, batch)
+    updates, opt_state = learner.tx.update(grads, learner.opt_state)
+    learner = learner.replace(params=optax.apply_updates(learner.params, updates),
+                              opt_state=opt_state, step=learner.step + 1)
+    return learner, {"rrd_loss": error}
+
+
+@jax.jit
+def update(learner: RRDLearner, batches: dict) -> tuple[RRDLearner, dict]:
+    """One gradient step per leading slice of `batches` (see `sample_bags`), in one lax.scan;
+    returns the learner and the mean uncorrected squared error over the steps."""
+    learner, metrics = jax.lax.scan(update_step, learner, batches)
+    return learner, jax.tree.map(jnp.mean, metrics)
+
+
+@jax.jit
+def predict(learner: RRDLearner, obs: jax.Array, action: jax.Array,
+            next_obs: jax.Array) -> jax.Array:
+    return learner.net.apply(learner.params, obs, action, next_obs)
+
+
+@functools.partial(jax.jit, static_argnames="num_updates")
+def update_sac(agent: sac.SAC, learner: RRDLearner, data: dict[str, jax.Array],
+               oldest: int | jax.Array, settled: int | jax.Array, capacity: int | jax.Array,
+               num_updates: int) -> tuple[sac.SAC, dict[str, jax.Array]]:
+    """sac.update with the reward of every sampled batch replaced by r̂(s, a, s') of the frozen
+    reward model (stop-gradient): the same rows, keys and steps, so it equals sac.update on a
+    mirror whose reward column holds r̂. The mirror's reward column is never read."""
+
+    def body(agent: sac.SAC, _):
+        key, batch_key = jax.random.split(agent.key)
+        batch = sac.sample_batch(batch_key, data, oldest, settled, capacity,
+                                 agent.config.batch_size)
+        reward = predict(learner, batch["obs"], batch["action"], batch["next_obs"])
+        batch["reward"] = jax.lax.stop_gradient(reward)
+        return sac.update_step(agent.replace(key=key), batch)
+
+    agent, metrics = jax.lax.scan(body, agent, length=num_updates)
+    return agent, jax.tree.map(jnp.mean, metrics)
+
+
+# --------------------------------------------------------------------- numpy side: sampling
+
+
+def settled_bags(buffer: ReplayBuffer) -> BagTable:
+    """The live bags that end before `settled`: a prefix of the table, as ends never decrease."""
+    table = buffer.bags()
+    n = int(np.searchsorted(table.end, buffer.settled))
+    return BagTable(*(column[:n] for column in table))
+
+
+def bag_offsets(rng: np.random.Generator, length: np.ndarray, k: int) -> np.ndarray:
+    """(len(length), k) offsets into bags of `length` steps: k distinct ones (a uniform k-subset,
+    from the k smallest of i.i.d. keys) where k <= length, k i.i.d. ones elsewhere ([C])."""
+    offsets = np.empty((len(length), k), np.int64)
+    distinct = k <= length
+    short = length[~distinct]
+    offsets[~distinct] = rng.integers(0, short[:, None], (len(short), k))
+    if distinct.any():
+        long = length[distinct]
+        keys = rng.random((len(long), int(long.max())))
+        keys[np.arange(keys.shape[1]) >= long[:, None]] = np.inf
+        offsets[distinct] = np.argpartition(keys, k - 1, axis=1)[:, :k]
+    return offsets
+
+
+def variance_coef(length: np.ndarray, k: int) -> np.ndarray:
+    """The factor that makes coef·Var̂_I/K unbiased for the variance of the sampled mean: the
+    finite-population 1 − K/|B| for distinct indices, and 1 for i.i.d. ones (K > |B|), where
+    1 − K/|B| would go negative ([C] does the same)."""
+    return np.where(k <= length, 1.0 - k / length, 1.0).astype(np.float32)
+
+
+def sample_bags(buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
+                shape: tuple[int, ...], k: int, length_weighted: bool) -> dict[str, np.ndarray]:
+    """Bags of `table` (settled ones) drawn i.i.d. into `shape`, with K steps each: obs, action,
+    next_obs (*shape, K, dim), target R(B)/|B| and var_coef (*shape). Only bag rewards enter."""
+    length = table.end - table.start + 1
+    size = int(np.prod(shape))
+    if length_weighted:
+        pick = np.searchsorted(np.cumsum(length), rng.integers(0, length.sum(), size), "right")
+    else:
+        pick = rng.integers(0, len(length), size)
+    length = length[pick]
+    rows = buffer.rows(table.start[pick, None] + bag_offsets(rng, length, k)).reshape(*shape, k)
+    return {"obs": buffer.obs[rows], "action": buffer.action[rows],
+            "next_obs": buffer.next_obs[rows],
+            "target": (table.reward[pick] / length).astype(np.float32).reshape(shape),
+            "var_coef": variance_coef(length, k).reshape(shape)}
+
+
+def predict_steps(learner: RRDLearner, buffer: ReplayBuffer, idx: np.ndarray,
+                  chunk: int = 16384) -> np.ndarray:
+    """r̂ of the live absolute steps `idx`, `chunk` at a time; a short call is padded to a power
+    of two (>= 256) to bound compilations."""
+    out = []
+    for start in range(0, len(idx), chunk):
+        part = idx[start : start + chunk]
+        size = max(256, 1 << (len(part) - 1).bit_length())
+        rows = buffer.rows(np.pad(part, (0, size - len(part)), mode="edge"))
+        r = predict(learner, buffer.obs[rows], buffer.action[rows], buffer.next_obs[rows])
+        out.append(np.asarray(r)[: len(part)])
+    return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+# --------------------------------------------------------------------- the Method
+
+
+class RRD(Method):
+    """RRD on bags. Reads `config.rrd` (an RRDConfig), `config.update_every` and
+    `config.updates_per_step` (the SAC updates per burst, which set the reward steps per burst)
+    and `config.seed`."""
+
+    name = "rrd"
+    metric_names = sac.METRIC_NAMES + ("rrd_loss",) + RECOVERY_METRICS
+
+    def __init__(self, config, obs_dim: int, act_dim: int):
+        super().__init__(config, obs_dim, act_dim)
+        self.rrd: RRDConfig = config.rrd
+        if self.rrd.bias_correction and self.rrd.sample_size < 2:
+            raise RlbrError("rrd: bias_correction needs sample_size >= 2 (a sample variance)")
+        key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
+        self.learner = RRDLearner.create(key, obs_dim, act_dim, self.rrd)
+        sac_updates = round(config.update_every * config.updates_per_step)
+        self.steps_per_update = round(sac_updates * self.rrd.updates_per_agent_update)
+        self.next_recovery = 0  # env step from which the next diagnostic is due
+        self.metrics: dict[str, float] = {}
+
+    def update(self, buffer, key, env_step):
+        c = self.rrd
+        table = settled_bags(buffer)
+        if len(table.id) == 0 or self.steps_per_update == 0:
+            return dict(self.metrics)
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
+        total = 0.0
+        for done in range(0, self.steps_per_update, c.scan_steps):
+            n = min(c.scan_steps, self.steps_per_update - done)
+            batches = sample_bags(buffer, table, rng, (n, c.bags_per_step), c.sample_size,
+                                  c.length_weighted)
+            self.learner, metrics = update(self.learner, batches)
+            total += float(metrics["rrd_loss"]) * n
+        self.metrics["rrd_loss"] = total / self.steps_per_update
+        if env_step >= self.next_recovery:
+            self.metrics.update(self.recovery(buffer, table))
+            self.next_recovery = env_step + c.recovery_every
+        return dict(self.metrics)
+
+    def recovery(self, buffer: ReplayBuffer, table: BagTable) -> dict[str, float]:
+        """The diagnostics on the latest `recovery_steps` settled steps: recent steps that the
+        model has trained on, a running check, not a held-out score."""
+        lo = max(buffer.oldest, buffer.settled - self.rrd.recovery_steps)
+        idx = np.arange(lo, buffer.settled)
+        predicted = predict_steps(self.learner, buffer, idx)
+        return recovery(predicted, buffer.step_reward[buffer.rows(idx)], table, lo)
+
+    def update_agent(self, agent, mirror, buffer, num_updates):
+        return update_sac(agent, self.learner, mirror.arrays, mirror.oldest, mirror.settled,
+                          mirror.capacity, num_updates)
+
+    def state_dict(self):
+        return {"learner": serialization.to_state_dict(self.learner),
+                "next_recovery": self.next_recovery, "metrics": dict(self.metrics)}
+
+    def load_state_dict(self, state):
+        self.learner = serialization.from_state_dict(self.learner, state["learner"])
+        self.next_recovery = int(state["next_recovery"])
+        self.metrics = {k: float(v) for k, v in state["metrics"].items()}
