@@ -21,12 +21,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from rlbr.experiments.report import RunRecord, Table  # noqa: E402
+from rlbr.experiments.report import RunRecord, Table
 
-RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
+RBT_VARIANTS = {"rbt": "full", "rbt-nobidir": "no bidirectional attention",
+                "rbt-nostate": "no next-state prediction", "rbt-none": "neither"}
 
 
 def _safe(text: str) -> str:
@@ -153,11 +154,10 @@ def ablation(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path]:
         if points:
             i, mean, std = map(np.array, zip(*points))
             ax.bar(i + (k - (len(variants) - 1) / 2) * width, mean, width, yerr=std, capsize=3,
-                   color=colors[column], label=column)
+                   color=colors[column], label=f"{column}: {RBT_VARIANTS[column.split(' ')[0]]}")
     ax.set_xticks(np.arange(len(rows)), [f"{env}\n{bags}" for env, bags in rows])
     ax.set_ylabel("final evaluation return")
-    ax.set_title("RBT ablation: full model vs without bidirectional attention / next-state "
-                 "prediction / both (mean ± std over seeds)", fontsize="medium")
+    ax.set_title("RBT ablation (mean ± std over seeds)")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize="small")
     return [_save(fig, out_dir / "ablation.png")]

@@ -10,8 +10,9 @@ A cell is the mean (std over seeds, ddof=0) of the final evaluation return: the 
 finished run's eval.csv, i.e. the mean true return of its evaluation episodes with the
 deterministic policy. Bold marks the best mean of the row and every method that is not
 significantly worse: a one-sided paired t-test (H1: the best is better), paired by seed over the
-seeds both finished, at 5%. A method sharing fewer than 2 seeds with the best is not tested and
-not bold. Unfinished, failed and missing runs are counted in each cell and listed under the table.
+seeds both finished, at 5% (differences that are the same on every seed have no t statistic:
+such a method is worse exactly when it is behind). A method sharing fewer than 2 seeds with the
+best is not tested and not bold. Unfinished, failed and missing runs are counted in each cell and listed under the table.
 """
 
 from __future__ import annotations
@@ -201,9 +202,12 @@ def _bold(row, columns: list[str], cells: dict) -> None:
         if len(common) < 2:
             cell.tested = False
             continue
-        p = ttest_rel([best.finals[s] for s in common], [cell.finals[s] for s in common],
-                      alternative="greater").pvalue
-        cell.bold = not p < ALPHA  # nan: identical returns on every seed, so not worse
+        ours, theirs = [best.finals[s] for s in common], [cell.finals[s] for s in common]
+        differences = np.subtract(ours, theirs)
+        if np.ptp(differences) == 0:  # no spread, no t statistic: worse iff behind on every seed
+            cell.bold = differences[0] <= 0
+        else:
+            cell.bold = ttest_rel(ours, theirs, alternative="greater").pvalue >= ALPHA
 
 
 CAPTION = ("Final evaluation return, mean (std over seeds): the last row of each finished run's "
@@ -307,7 +311,7 @@ def to_csv(table: Table) -> str:
 class ReportArgs:
     """Tables (and with --plots, figures) of the runs under a directory."""
 
-    dir: tyro.conf.Positional[str]
+    dir: typing.Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
     """A sweep's --out, or any directory holding run directories."""
     format: typing.Literal["md", "latex", "csv"] = "md"
     plots: bool = False

@@ -46,7 +46,6 @@ import signal
 import subprocess
 import sys
 import time
-import types
 import typing
 from collections import deque
 from pathlib import Path
@@ -55,7 +54,7 @@ import tyro
 import yaml
 
 from rlbr.errors import RlbrError
-from rlbr.train.config import PROFILES, TrainConfig, apply_profile
+from rlbr.train.config import PROFILES, TrainConfig, apply_profile, coerce, from_dict
 from rlbr.train.rundir import run_path, write_json
 
 REQUIRED = ("envs", "bags", "methods", "seeds", "steps")
@@ -71,84 +70,14 @@ SCALED = ("steps", "start_steps", "checkpoint_every", "log_every", "eval_every")
 MAX_SCALED_EVALS = 20
 INTERRUPTED = {128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM}
 """Exit codes of a run that stopped on a signal after writing its checkpoint."""
+CACHE = ".jax-cache"
+"""The sweep's XLA compilation cache, under --out."""
 SIGNAL_GRACE_S = 150
 """How long a SLURM job whose runs were stopped from outside waits for submitit's requeue signal
 (SIGUSR2 follows a preemption's SIGTERM, and the time-limit signal comes 90 s early)."""
 
 
 # --------------------------------------------------------------------- typed values from YAML/JSON
-def _number(value) -> float | int | None:
-    if isinstance(value, bool):
-        return None
-    if isinstance(value, (int, float)):
-        return value
-    if isinstance(value, str):  # YAML 1.1 reads 3e-4 and 1e6 as strings
-        try:
-            return float(value)
-        except ValueError:
-            return None
-    return None
-
-
-def _type_name(hint) -> str:
-    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
-
-
-def coerce(value, hint):
-    """`value` as a config field of type `hint`, or RlbrError saying what was expected."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        for arg in args:
-            if arg is not type(None):
-                with contextlib.suppress(RlbrError):
-                    return coerce(value, arg)
-    elif origin is tuple:
-        if isinstance(value, (list, tuple)):
-            kinds = [args[0]] * len(value) if args[1:] == (Ellipsis,) else list(args)
-            if len(kinds) == len(value):
-                return tuple(coerce(v, k) for v, k in zip(value, kinds))
-    elif origin is typing.Literal:
-        if value in args:
-            return value
-    elif dataclasses.is_dataclass(hint):
-        if isinstance(value, dict):
-            return from_dict(hint, value)
-    elif hint is bool:
-        if isinstance(value, bool):
-            return value
-    elif hint is int:
-        number = _number(value)
-        if number is not None and float(number).is_integer():
-            return int(number)
-    elif hint is float:
-        number = _number(value)
-        if number is not None:
-            return float(number)
-    elif hint is str:
-        if isinstance(value, str):
-            return value
-    else:
-        raise RlbrError(f"fields of type {_type_name(hint)} cannot be set from a spec")
-    raise RlbrError(f"expected {_type_name(hint)}, got {value!r}")
-
-
-def from_dict(cls, data: dict):
-    """A (nested) config dataclass from plain data, e.g. dataclasses.asdict of one."""
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    values = {}
-    for key, value in data.items():
-        if key not in names:
-            raise RlbrError(f"unknown field {key!r} of {cls.__name__} (fields: {', '.join(names)})")
-        try:
-            values[key] = coerce(value, hints[key])
-        except RlbrError as e:
-            raise RlbrError(f"{key}: {e}") from None
-    return cls(**values)
-
-
 def with_field(obj, dotted: str, value):
     """A copy of the config dataclass `obj` with the (dotted, nested) field set to `value`."""
     head, _, rest = dotted.partition(".")
@@ -236,9 +165,6 @@ class Sweep:
     missing: dict[str, int]
     """Methods the spec names that are not registered, with the line of each."""
 
-    def runnable(self) -> list[Run]:
-        return [r for r in self.runs if r.config.method not in self.missing]
-
     def check_available(self) -> None:
         """Refuse methods that are not registered (the caller decides whether that is fatal)."""
         from rlbr.methods import METHODS
@@ -296,11 +222,16 @@ class _Doc:
     def leaves(self, node, key: str, prefix: str = "") -> list[tuple[str, object, object]]:
         """(dotted key, key node, value node) of a nested mapping such as `overrides`."""
         out = []
-        for name, (k, v) in self.mapping(node, key).items():
+        for name, (k, v) in self.mapping(node, key + ("." + prefix[:-1] if prefix else "")).items():
             if isinstance(v, yaml.MappingNode):
                 out += self.leaves(v, key, f"{prefix}{name}.")
             else:
                 out.append((prefix + name, k, v))
+        seen = set()
+        for dotted, k, _ in out:
+            if dotted in seen:
+                raise self.error(k, f"{key}.{dotted}", "given twice")
+            seen.add(dotted)
         return out
 
     def items(self, node, key: str, kind: type) -> list[tuple[object, object]]:
@@ -313,7 +244,7 @@ class _Doc:
         for item in node.value:
             value = self.value(item, key)
             if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-                raise self.error(item, key, f"expected a {kind.__name__}, got {value!r}")
+                raise self.error(item, key, f"expected {kind.__name__} items, got {value!r}")
             if json.dumps(value) in seen:
                 raise self.error(item, key, f"{value!r} is listed twice")
             seen.add(json.dumps(value))
@@ -386,35 +317,35 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         raise doc.error(top["profile"][1], "profile", f"unknown profile {profile!r} "
                         f"(choose from {', '.join(PROFILES)})")
 
-    def override(config: TrainConfig, key: str, value, node) -> TrainConfig:
-        field = key.partition(".")[0]
+    def override(config: TrainConfig, block: str, key: str, value, node) -> TrainConfig:
+        field, where = key.partition(".")[0], f"{block}.{key}"
         if field in GRID_FIELDS:
-            raise doc.error(node, key, f"set by the grid: use the spec's key {GRID_FIELDS[field]!r}")
+            raise doc.error(node, where, f"set by the grid: use the spec's key {GRID_FIELDS[field]!r}")
         if field in OWN_FIELDS:
-            raise doc.error(node, key, "set by rlbr sweep itself")
+            raise doc.error(node, where, "set by rlbr sweep itself")
         try:
             return with_field(config, key, value)
         except RlbrError as e:
-            raise doc.error(node, key, str(e)) from None
+            raise doc.error(node, where, str(e)) from None
 
     base = dataclasses.replace(apply_profile(TrainConfig(), profile), steps=spec_steps)
     settings_line = top["steps"][0]
     if "overrides" in top:
         settings_line = top["overrides"][0]
         for key, k, v in doc.leaves(top["overrides"][1], "overrides"):
-            base = override(base, key, doc.value(v, key), k)
+            base = override(base, "overrides", key, doc.value(v, key), k)
 
     variants = [("", base)]
     if "vary" in top:
         axes = []
         for key, k, v in doc.leaves(top["vary"][1], "vary"):
             axes.append([(f"{key}={json.dumps(value, separators=(',', ':'))}",
-                          key, value, node) for value, node in doc.items(v, key, object)])
+                          key, value, node) for value, node in doc.items(v, f"vary.{key}", object)])
         variants = []
         for combination in itertools.product(*axes):
             config = base
             for _, key, value, node in combination:
-                config = override(config, key, value, node)
+                config = override(config, "vary", key, value, node)
             variants.append((",".join(label for label, *_ in combination), config))
 
     if steps is not None:
@@ -445,13 +376,16 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
                 slurm = with_field(slurm, key, doc.value(v, key))
             except RlbrError as e:
                 raise doc.error(k, f"slurm.{key}", str(e)) from None
+            least = 0 if key == "gpus" else 1
+            if isinstance(getattr(slurm, key), int) and getattr(slurm, key) < least:
+                raise doc.error(k, f"slurm.{key}", f"must be >= {least}, got {getattr(slurm, key)}")
     return Sweep(name, doc.path, root, runs, slurm, missing)
 
 
 def scaled(config: TrainConfig, factor: float) -> TrainConfig:
     """The run `factor` times as long, its step cadences alike (see the module docstring)."""
-    values = {name: max(int(round(getattr(config, name) * factor)), 1) for name in SCALED}
-    values["start_steps"] = int(round(config.start_steps * factor))
+    values = {name: max(round(getattr(config, name) * factor), 1) for name in SCALED}
+    values["start_steps"] = round(config.start_steps * factor)
     values["eval_every"] = max(values["eval_every"], -(-values["steps"] // MAX_SCALED_EVALS))
     return dataclasses.replace(config, **values)
 
@@ -571,10 +505,16 @@ def _usr2_blocked():
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _run_env(threads: int) -> dict[str, str]:
-    """The environment of one run: thread pools sized to its share of the cores, and no GPU
-    memory preallocation, so that runs can share a device."""
+def _run_env(threads: int, cache: Path | None) -> dict[str, str]:
+    """The environment of one run: thread pools sized to its share of the cores, no GPU memory
+    preallocation (so that runs can share a device), and a persistent XLA compilation cache
+    shared by the sweep's runs: a run whose shapes an earlier run compiled starts in a second or
+    two instead of ten (a user's own JAX_COMPILATION_CACHE_DIR wins)."""
     env = dict(os.environ)
+    if cache is not None:
+        env.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache))
+        env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        env.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         env[var] = str(threads)
     if threads == 1:
@@ -588,8 +528,8 @@ class LocalPool:
     """Runs as child processes, at most `max_parallel` at a time. When they fit, each child is
     pinned to its own share of this process's cores; its output goes to <run dir>/stdout.log."""
 
-    def __init__(self, runs: list[Run], max_parallel: int, label: str = "sweep",
-                 live: bool | None = None, done_before: int = 0):
+    def __init__(self, runs: list[Run], max_parallel: int, cache: Path | None = None,
+                 label: str = "sweep", live: bool | None = None, done_before: int = 0):
         if max_parallel < 1:
             raise RlbrError(f"--max-parallel must be >= 1, got {max_parallel}")
         self.pending = deque(runs)
@@ -600,6 +540,7 @@ class LocalPool:
             [cores[i * per_run:(i + 1) * per_run] for i in range(max_parallel)] if per_run
             else [None] * max_parallel)
         self.threads = max(per_run, 1)
+        self.cache = cache
         self.running: dict[int, _Child] = {}
         self.outcomes: list[Outcome] = []
         self.stop_signal: int | None = None
@@ -643,7 +584,7 @@ class LocalPool:
         _prepare(run)
         run.dir.mkdir(parents=True, exist_ok=True)
         cpus = self.slots[slot]
-        log = open(run.dir / "stdout.log", "a")
+        log = open(run.dir / "stdout.log", "a")  # noqa: SIM115 (closed when the run ends)
         log.write(f"=== rlbr sweep {time.strftime('%Y-%m-%d %H:%M:%S')}: {run.name} [{run.id}]"
                   f"{' on cpus ' + ','.join(map(str, cpus)) if cpus else ''}\n")
         log.flush()
@@ -652,7 +593,7 @@ class LocalPool:
                    json.dumps(dataclasses.asdict(run.config))]
         with _usr2_blocked():
             proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log,
-                                    stderr=subprocess.STDOUT, env=_run_env(self.threads),
+                                    stderr=subprocess.STDOUT, env=_run_env(self.threads, self.cache),
                                     start_new_session=True)
         self.running[slot] = _Child(run, proc, log, cpus, time.perf_counter(), fresh)
 
@@ -732,14 +673,14 @@ class SlurmJob:
     preempted or about to run out of time, submitit calls `checkpoint`: the runs checkpoint and
     stop, and the job is requeued as a copy of itself, whose runs resume."""
 
-    def __init__(self, runs: list[tuple[dict, str]]):
-        self.runs = runs
+    def __init__(self, runs: list[tuple[dict, str]], cache: str):
+        self.runs, self.cache = runs, cache
         self._pool: LocalPool | None = None
 
     def __call__(self) -> dict[str, str]:
         runs = [Run(from_dict(TrainConfig, config), variant) for config, variant in self.runs]
         todo = [r for r in runs if run_status(r) in ("new", "partial")]
-        self._pool = LocalPool(todo, max_parallel=max(len(todo), 1), live=False)
+        self._pool = LocalPool(todo, max(len(todo), 1), Path(self.cache), live=False)
         outcomes = self._pool.run()
         if any(o.status == "partial" for o in outcomes):
             time.sleep(SIGNAL_GRACE_S)  # stopped from outside: let submitit's signal requeue us
@@ -751,7 +692,7 @@ class SlurmJob:
         if self._pool is not None:
             self._pool.stop(signal.SIGTERM)
             self._pool.wait()
-        return submitit.helpers.DelayedSubmission(SlurmJob(self.runs))
+        return submitit.helpers.DelayedSubmission(SlurmJob(self.runs, self.cache))
 
 
 def submit_slurm(sweep: Sweep, runs: list[Run], options: SlurmOptions) -> list:
@@ -766,16 +707,21 @@ def submit_slurm(sweep: Sweep, runs: list[Run], options: SlurmOptions) -> list:
     executor.update_parameters(**{k: v for k, v in params.items() if v is not None})
     size = options.runs_per_job
     with executor.batch():
-        jobs = [executor.submit(SlurmJob([(dataclasses.asdict(r.config), r.variant)
-                                          for r in runs[i:i + size]]))
+        jobs = [executor.submit(SlurmJob([(_absolute(r.config), r.variant) for r in runs[i:i + size]],
+                                         str((sweep.out / CACHE).resolve())))
                 for i in range(0, len(runs), size)]
     return jobs
+
+
+def _absolute(config: TrainConfig) -> dict:
+    """A config for a job, which need not start in this directory."""
+    return dataclasses.asdict(dataclasses.replace(config, out=str(Path(config.out).resolve())))
 
 
 def _queued(job_ids: set[str]) -> bool:
     """Whether SLURM still lists any of these jobs (pending, running, requeued)."""
     result = subprocess.run(["squeue", "-h", "-o", "%i", "-j", ",".join(sorted(job_ids))],
-                            capture_output=True, text=True)
+                            capture_output=True, text=True, check=False)
     return bool(result.stdout.strip())
 
 
@@ -801,7 +747,7 @@ def watch_slurm(sweep: Sweep, runs: list[Run], jobs: list, poll_s: float = 5.0) 
 class SweepArgs:
     """Run a grid of training runs from a YAML spec; rerunning it continues where it stopped."""
 
-    spec: tyro.conf.Positional[str]
+    spec: typing.Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SPEC.yaml")]
     """The sweep spec (see experiments/*.yaml)."""
     out: str | None = None
     """Root of the run directories (default: runs/<spec name>)."""
@@ -823,9 +769,13 @@ class SweepArgs:
     time: int | None = None
     """slurm: minutes per job."""
     cpus: int | None = None
+    """slurm: CPUs per job."""
     gpus: int | None = None
+    """slurm: GPUs per job."""
     mem: str | None = None
+    """slurm: memory per job, e.g. 16G."""
     runs_per_job: int | None = None
+    """slurm: runs side by side in one job."""
 
 
 def cmd_sweep(argv: list[str]) -> int:
@@ -838,9 +788,10 @@ def cmd_sweep(argv: list[str]) -> int:
         for run in sweep.runs:
             print(f"  {statuses[run.id]:<8} {run.id}  {run.name}")
         print(_counts(statuses.values()))
-        for method, line in sweep.missing.items():
-            print(f"note: {sweep.spec}:{line}: method {method!r} is not registered yet: its runs "
-                  "are listed as missing (a real sweep needs --allow-missing)")
+        if sweep.missing:
+            names = ", ".join(f"{m} (line {line})" for m, line in sweep.missing.items())
+            print(f"note: {sweep.spec}: not registered yet, so listed as missing: {names}; "
+                  "a real sweep of this spec needs --allow-missing")
         return 0
     if not args.allow_missing:
         sweep.check_available()
@@ -863,7 +814,8 @@ def cmd_sweep(argv: list[str]) -> int:
     interrupted = None
     outcomes: list[Outcome] = []
     if args.executor == "local" and todo:
-        pool = LocalPool(todo, args.max_parallel or len(os.sched_getaffinity(0)), sweep.name,
+        pool = LocalPool(todo, args.max_parallel or len(os.sched_getaffinity(0)),
+                         sweep.out / CACHE, sweep.name,
                          done_before=sum(s == "done" for s in statuses.values()))
         handlers = {s: signal.signal(s, lambda signum, _: pool.stop(signum))
                     for s in (signal.SIGINT, signal.SIGTERM)}
@@ -922,7 +874,7 @@ def _finish(sweep: Sweep, outcomes: list[Outcome], wall_s: float, interrupted: i
               f"{sum(o.process_s for o in done):.1f} s; start-up {startup:.1f} s per new run",
               file=sys.stderr)
     if interrupted is not None:
-        print(f"  interrupted: rerun the same command to resume", file=sys.stderr)
+        print("  interrupted: rerun the same command to resume", file=sys.stderr)
         return 128 + interrupted
     unfinished = [s for s in statuses.values() if s not in ("done", "missing")]
     return 1 if unfinished else 0

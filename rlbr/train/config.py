@@ -3,9 +3,13 @@ published settings). Every run writes its resolved config into spec.json."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import types
+import typing
 
 from rlbr.agents.sac import SACConfig
+from rlbr.errors import RlbrError
 from rlbr.methods.rrd import RRDConfig
 
 
@@ -56,25 +60,78 @@ PROFILES = {
 
 def apply_profile(config: TrainConfig, profile: str) -> TrainConfig:
     """The profile's values on top of the dataclass defaults (the command line goes on top)."""
-    from rlbr.errors import RlbrError
-
     if profile not in PROFILES:
         raise RlbrError(f"unknown profile {profile!r} (choose from {', '.join(PROFILES)})")
     return dataclasses.replace(config, profile=profile, **PROFILES[profile])
 
 
-def config_from_dict(cls, values: dict):
-    """Rebuild a (nested) config dataclass from its `dataclasses.asdict` form, e.g. spec.json;
-    JSON lists become the tuples the fields are typed with."""
-    kwargs = {}
-    for field in dataclasses.fields(cls):
-        if field.name not in values:
-            continue
-        value = values[field.name]
-        default = field.default
-        if dataclasses.is_dataclass(default):
-            value = config_from_dict(type(default), value)
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[field.name] = value
-    return cls(**kwargs)
+def _number(value) -> float | int | None:
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, float)):
+        return value
+    if isinstance(value, str):  # YAML 1.1 reads 3e-4 and 1e6 as strings
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    return None
+
+
+def _type_name(hint) -> str:
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+def coerce(value, hint):
+    """`value` as a config field of type `hint`, or RlbrError saying what was expected."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in args:
+            if arg is not type(None):
+                with contextlib.suppress(RlbrError):
+                    return coerce(value, arg)
+    elif origin is tuple:
+        if isinstance(value, (list, tuple)):
+            kinds = [args[0]] * len(value) if args[1:] == (Ellipsis,) else list(args)
+            if len(kinds) == len(value):
+                return tuple(coerce(v, k) for v, k in zip(value, kinds))
+    elif origin is typing.Literal:
+        if value in args:
+            return value
+    elif dataclasses.is_dataclass(hint):
+        if isinstance(value, dict):
+            return from_dict(hint, value)
+    elif hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        number = _number(value)
+        if number is not None and float(number).is_integer():
+            return int(number)
+    elif hint is float:
+        number = _number(value)
+        if number is not None:
+            return float(number)
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    else:
+        raise RlbrError(f"fields of type {_type_name(hint)} cannot be set from a spec")
+    raise RlbrError(f"expected {_type_name(hint)}, got {value!r}")
+
+
+def from_dict(cls, data: dict):
+    """A (nested) config dataclass from plain data, e.g. dataclasses.asdict of one."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    values = {}
+    for key, value in data.items():
+        if key not in names:
+            raise RlbrError(f"unknown field {key!r} of {cls.__name__} (fields: {', '.join(names)})")
+        try:
+            values[key] = coerce(value, hints[key])
+        except RlbrError as e:
+            raise RlbrError(f"{key}: {e}") from None
+    return cls(**values)

@@ -25,7 +25,7 @@ from rlbr.envs import make_env
 from rlbr.errors import RlbrError
 from rlbr.methods import make_method
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig, config_from_dict
+from rlbr.train.config import TrainConfig, from_dict
 from rlbr.train.rundir import CsvLog, run_path, spec_record, write_json
 
 EVAL_COLUMNS = ["env_step", "return_mean", "return_std", "returns"]
@@ -279,5 +279,5 @@ def train(config: TrainConfig) -> dict:
 
 def _resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:
     """A resumed run keeps its saved configuration (only how progress is shown may change)."""
-    restored = config_from_dict(TrainConfig, saved)
+    restored = from_dict(TrainConfig, saved)
     return dataclasses.replace(restored, resume=True, no_progress=config.no_progress)

@@ -76,7 +76,7 @@ fi
 # daemons of an earlier set-up may be gone (a fresh session) or run an old config: start anew
 for daemon in slurmd slurmctld; do
   pid=$(cat "$STATE/$daemon.pid" 2>/dev/null || true)
-  if [ -n "$pid" ] && kill -0 "$pid" 2>/dev/null; then
+  if [ -n "$pid" ] && [ "$(cat "/proc/$pid/comm" 2>/dev/null)" = "$daemon" ]; then
     kill "$pid"
     for _ in $(seq 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
   fi

@@ -1,0 +1,165 @@
+"""rlbr report: the paper's table from hand-made run directories with known final returns, the
+paired t-test bolding, runs that did not finish, the three formats and the figures."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import ttest_ind, ttest_rel
+
+from rlbr.cli import main
+from rlbr.errors import RlbrError
+from rlbr.experiments.report import gather, make_table, to_csv, to_latex, to_markdown
+
+BEST = [100.0, 110.0, 120.0, 130.0]
+CLOSE = [104.0, 100.0, 125.0, 124.0]  # lower mean, but the differences straddle 0
+PAIRED = [99.0, 108.8, 119.1, 128.9]  # about 1 below the best on every seed: worse when paired
+FAR = [50.0, 55.0, 52.0, 51.0]
+
+
+def make_run(root: Path, env: str, bags: str, method: str, seed: int, final: float | None,
+             status: str = "finished", steps: int = 1000, **settings) -> Path:
+    """A run directory as the loop leaves it: spec.json, eval.csv (two evaluations, the last one
+    `final`) and, unless unfinished, summary.json."""
+    directory = root / env.replace(":", "_") / bags.replace(":", "_") / method / f"seed{seed}"
+    directory.mkdir(parents=True)
+    config = {"env": env, "bags": bags, "method": method, "seed": seed, "steps": steps,
+              "out": str(root), "resume": False, "no_progress": True, **settings}
+    (directory / "spec.json").write_text(json.dumps({"config": config}))
+    rows = ["env_step,return_mean,return_std,returns"]
+    if final is not None:
+        rows += [f"{steps // 2},{final / 2},1.0,{final / 2}", f"{steps},{final},1.0,{final}"]
+    (directory / "eval.csv").write_text("\n".join(rows) + "\n")
+    if status != "unfinished":
+        (directory / "summary.json").write_text(json.dumps(
+            {"status": status, "error": "non-finite reward nan at step 30" if status == "failed" else None}))
+    return directory
+
+
+@pytest.fixture
+def runs(tmp_path) -> Path:
+    """Hopper-v5/narrow: rbt best, ircr close (bold), rrd worse when paired, sac far worse,
+    hc with one finished seed of four; Ant-v5/narrow: everything ties but a method with no
+    finished run; Ant-v5/broad has one run that never started (named by a sweep manifest)."""
+    root = tmp_path / "runs"
+    for method, finals in {"rbt": BEST, "ircr": CLOSE, "rrd": PAIRED, "sac": FAR}.items():
+        for seed, final in enumerate(finals):
+            make_run(root, "Hopper-v5", "narrow", method, seed, final)
+    make_run(root, "Hopper-v5", "narrow", "hc", 0, 90.0)
+    make_run(root, "Hopper-v5", "narrow", "hc", 1, 90.0, status="unfinished")
+    make_run(root, "Hopper-v5", "narrow", "hc", 2, None, status="failed")
+    make_run(root, "Hopper-v5", "narrow", "hc", 3, None, status="unfinished")
+    for seed in range(2):
+        make_run(root, "Ant-v5", "narrow", "rbt", seed, 10.0)
+        make_run(root, "Ant-v5", "narrow", "ircr", seed, 10.0)
+        make_run(root, "Ant-v5", "narrow", "sac", seed, 3.0, status="unfinished")
+    make_run(root, "Ant-v5", "broad", "rbt", 0, 7.0)
+    missing = {"env": "Ant-v5", "bags": "broad", "method": "rbt", "seed": 1, "steps": 1000,
+               "out": str(root), "resume": True, "no_progress": True}
+    (root / "t.sweep.json").write_text(json.dumps({"name": "t", "runs": [
+        {"id": "x", "dir": "Ant-v5/broad/rbt/seed1", "variant": "", "config": missing}]}))
+    return root
+
+
+def test_paired_t_test_bolds_best_and_not_significantly_worse(runs):
+    table = make_table(gather(runs), paper_order=True)
+    assert table.columns == ["sac", "ircr", "rrd", "hc", "rbt"]
+    hopper = {c: table.cells[("Hopper-v5", "narrow"), c] for c in table.columns}
+    assert hopper["rbt"].mean == pytest.approx(115.0) and hopper["rbt"].std == pytest.approx(np.std(BEST))
+    # the hand-made numbers do what they are meant to: check them against scipy directly
+    assert ttest_rel(BEST, CLOSE, alternative="greater").pvalue > 0.05
+    assert ttest_rel(BEST, PAIRED, alternative="greater").pvalue < 0.05
+    assert ttest_ind(BEST, PAIRED, alternative="greater").pvalue > 0.05  # unpaired: no difference
+    assert {c for c, cell in hopper.items() if cell.bold} == {"rbt", "ircr"}
+    # hc: one finished seed of four, so one seed in common with the best: no test, not bold
+    assert hopper["hc"].finals == {0: 90.0} and hopper["hc"].seeds == 4
+    assert not hopper["hc"].tested and not hopper["hc"].bold
+
+
+def test_the_best_is_the_highest_mean_among_cells_with_results(runs):
+    table = make_table(gather(runs))
+    ant = {c: table.cells.get((("Ant-v5", "narrow"), c)) for c in table.columns}
+    assert ant["rbt"].bold and ant["ircr"].bold  # identical returns on every seed: not worse
+    assert ant["sac"].finals == {} and not ant["sac"].bold and ant["hc"] is None
+    broad = table.cells[("Ant-v5", "broad"), "rbt"]
+    assert broad.finals == {0: 7.0} and broad.seeds == 2 and broad.bold
+
+
+def test_markdown_marks_every_run_that_did_not_finish(runs):
+    text = to_markdown(make_table(gather(runs), paper_order=True), "Table A")
+    lines = text.splitlines()
+    assert "| env | bags | sac | ircr | rrd | hc | rbt |" in lines
+    hopper = next(line for line in lines if line.startswith("| Hopper-v5 | narrow |"))
+    assert hopper.split(" | ")[2:] == ["52.00 (1.87)", "**113.25 (11.34)**", "113.95 (11.18)",
+                                       "90.00 (0.00) [1/4] ‡", "**115.00 (11.18)** |"]
+    ant = next(line for line in lines if line.startswith("| Ant-v5 | narrow |"))
+    assert "— [0/2]" in ant and ant.endswith("| **10.00 (0.00)** |")
+    assert "| Ant-v5 | broad |" in text and "**7.00 (0.00)** [1/2]" in text
+    assert "last row of each finished run's eval.csv" in text and "one-sided paired t-test" in text
+    assert "Not finished (6 runs):" in text
+    assert "hc on Hopper-v5 narrow seed 2: failed: non-finite reward nan at step 30" in text
+    assert "hc on Hopper-v5 narrow seed 1: unfinished at step 1000 of 1000" in text
+    assert "hc on Hopper-v5 narrow seed 3: unfinished, no evaluation yet" in text
+    assert "rbt on Ant-v5 broad seed 1: missing (never started)" in text
+
+
+def test_latex_and_csv(runs):
+    table = make_table(gather(runs), paper_order=True)
+    latex = to_latex(table, "Table A")
+    assert r"\textbf{115.00 (11.18)}" in latex and r"\textbf{113.25 (11.34)}" in latex
+    assert "113.95 (11.18) &" in latex and r"--- [0/2]" in latex and r"$^\ddagger$" in latex
+    assert latex.count(r"\\") == 1 + len(table.rows)
+    rows = list(csv.DictReader(io.StringIO(to_csv(table))))
+    rrd = next(r for r in rows if r["env"] == "Hopper-v5" and r["method"] == "rrd")
+    assert (float(rrd["mean"]), rrd["bold"], rrd["finished"], rrd["seeds"]) == (113.95, "0", "4", "4")
+    hc = next(r for r in rows if r["env"] == "Hopper-v5" and r["method"] == "hc")
+    assert (hc["finished"], hc["failed"], hc["unfinished"], hc["tested"]) == ("1", "1", "2", "0")
+    broad = next(r for r in rows if r["bags"] == "broad")
+    assert broad["missing"] == "1" and broad["finals"] == "0:7"
+
+
+def test_settings_that_differ_get_their_own_columns(tmp_path):
+    root = tmp_path / "runs"
+    for seed in range(2):
+        make_run(root / "a", "Pendulum-v1", "traj", "uniform", seed, 1.0, steps=1000)
+        make_run(root / "b", "Pendulum-v1", "traj", "uniform", seed, 2.0, steps=2000)
+        make_run(root / "a", "Pendulum-v1", "traj", "sac", seed, 0.5, steps=1000)
+    table = make_table(gather(root))
+    assert table.columns == ["sac", "uniform (steps=1000)", "uniform (steps=2000)"]
+    row = ("Pendulum-v1", "traj")
+    assert table.cells[row, "uniform (steps=2000)"].bold  # 1 above the others on both seeds:
+    assert not table.cells[row, "uniform (steps=1000)"].bold  # no spread, so worse
+    assert not table.cells[row, "sac"].bold
+
+
+def test_command_line_formats_and_plots(runs, tmp_path, capsys):
+    for seed in range(2):  # a bag-length axis and RBT variants, for those figures
+        for bags in ("fixed:25", "fixed:100", "traj"):
+            make_run(runs, "Pendulum-v1", bags, "rbt", seed, -100.0 - seed - len(bags))
+            make_run(runs, "Pendulum-v1", bags, "rbt-none", seed, -300.0 + seed)
+    case = runs / "Pendulum-v1" / "fixed_25" / "rbt" / "seed0"
+    rng = np.random.default_rng(0)
+    np.savez(case / "redistribution.npz", step_reward=rng.normal(size=200),
+             predicted=rng.normal(size=200), bags=[(s, s + 24, 1.0) for s in range(0, 200, 25)],
+             env_step=5000)
+    assert main(["report", str(runs), "--format", "csv", "--out", str(tmp_path / "t.csv"), "--plots"]) == 0
+    assert (tmp_path / "t.csv").read_text().startswith("env,bags,method,mean")
+    assert main(["report", str(runs), "--format", "latex"]) == 0
+    assert r"\begin{tabular}" in capsys.readouterr().out
+    plots = runs / "plots"
+    names = sorted(p.name for p in plots.glob("*.png"))
+    assert names == ["ablation.png", "bag-length.png", "curves-Ant-v5.png", "curves-Hopper-v5.png",
+                     "curves-Pendulum-v1.png", "redistribution-Pendulum-v1-fixed_25-rbt-seed0.png"]
+    assert all((plots / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)
+
+
+def test_a_directory_without_runs_is_refused(tmp_path, capsys):
+    with pytest.raises(RlbrError, match="no run directories"):
+        gather(tmp_path)
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "is not a directory" in capsys.readouterr().err
