@@ -31,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from rlbr.errors import RlbrError
+from rlbr.fileio import fsync_dir, write_atomic
 
 IMMUTABLE = ("obs", "next_obs", "action", "step_reward", "terminated", "truncated", "episode",
              "step")
@@ -458,7 +459,7 @@ class ReplayBuffer:
         files[mutable] = _write_npz(directory / mutable, {
             "reward": self.reward[live], "bag_count": self.bag_count[live],
             "bag_start": table.start, "bag_end": table.end, "bag_reward": table.reward})
-        _fsync_dir(directory)
+        fsync_dir(directory)
         manifest = {
             "format": FORMAT, "version": VERSION, "uuid": self.uuid, "save": save,
             "capacity": self.capacity, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
@@ -468,7 +469,7 @@ class ReplayBuffer:
             "blocks": blocks, "mutable": mutable, "files": files,
         }
         if previous:  # a copy, not a rename: manifest.json must exist at every moment
-            _write_atomic(directory / MANIFEST_PREVIOUS, (directory / MANIFEST).read_bytes())
+            write_atomic(directory / MANIFEST_PREVIOUS, (directory / MANIFEST).read_bytes())
         _write_manifest(directory, manifest)
         keep = set(files) | set(previous["files"] if previous else ())
         for path in directory.iterdir():
@@ -539,25 +540,8 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> dict:
     stream = io.BytesIO()
     np.savez(stream, **arrays)
     data = stream.getvalue()
-    _write_atomic(path, data)
+    write_atomic(path, data)
     return {"bytes": len(data), "crc32": zlib.crc32(data)}
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _manifest_crc(manifest: dict) -> int:
@@ -568,8 +552,8 @@ def _manifest_crc(manifest: dict) -> int:
 
 def _write_manifest(directory: Path, manifest: dict) -> None:
     manifest = {**manifest, "crc32": _manifest_crc(manifest)}
-    _write_atomic(directory / MANIFEST, json.dumps(manifest, indent=1).encode())
-    _fsync_dir(directory)
+    write_atomic(directory / MANIFEST, json.dumps(manifest, indent=1).encode())
+    fsync_dir(directory)
 
 
 def _previous_manifest(directory: Path, strict: bool = False, name: str = MANIFEST) -> dict | None:

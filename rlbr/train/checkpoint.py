@@ -13,7 +13,6 @@ the previous checkpoint whole. Loading verifies every checksum before any of the
 from __future__ import annotations
 
 import json
-import os
 import zlib
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from flax import serialization
 
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.errors import RlbrError
+from rlbr.fileio import write_atomic
 from rlbr.train.rundir import write_json
 
 FORMAT = 1
@@ -36,15 +36,6 @@ def exists(run_dir: Path) -> bool:
     return (run_dir / "checkpoint" / "checkpoint.json").exists()
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-
-
 def save(trainer) -> None:
     d = _dir(trainer)
     d.mkdir(parents=True, exist_ok=True)
@@ -55,7 +46,7 @@ def save(trainer) -> None:
              "method": jax.device_get(trainer.method.state_dict())}
     blob = serialization.msgpack_serialize(state)
     state_file = f"state-{generation}.msgpack"
-    _write_bytes(d / state_file, blob)
+    write_atomic(d / state_file, blob)
     meta = {
         "format": FORMAT,
         "generation": generation,

@@ -8,12 +8,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import platform
 import subprocess
 import sys
 from importlib import metadata
 from pathlib import Path
+
+from rlbr.fileio import write_atomic
 
 PACKAGES = ("rlbr", "jax", "jaxlib", "flax", "optax", "numpy", "gymnasium", "mujoco", "dm_control")
 
@@ -24,17 +25,8 @@ def run_path(out: str, env: str, bags: str, method: str, seed: int) -> Path:
     return Path(out) / clean(env) / clean(bags) / method / f"seed{seed}"
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_json(path: Path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, default=str) + "\n")
+    write_atomic(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())
 
 
 def git_sha() -> str:
