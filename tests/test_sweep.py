@@ -13,8 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import pytest
 
 from rlbr.cli import main
@@ -36,34 +34,6 @@ overrides:
   sac.hidden_dims: [32, 32]
   sac.batch_size: 32
 """
-
-
-class FaultyEnv(gym.Env):
-    """Pendulum-shaped; at step 30 its reward turns NaN (`nan`) or its step raises (`crash`)."""
-
-    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
-    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
-
-    def __init__(self, fault: str):
-        self.fault = fault
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t = 0
-        return np.zeros(3, np.float32), {}
-
-    def step(self, action):
-        self.t += 1
-        if self.t == 30 and self.fault == "crash":
-            raise RuntimeError("boom at step 30")
-        reward = np.nan if self.t == 30 else 1.0
-        return np.zeros(3, np.float32), reward, False, self.t >= 50, {}
-
-
-# Run processes find these as "test_sweep:RlbrSweepNan-v0" (gym.make imports the module first).
-for _fault in ("nan", "crash"):
-    if f"RlbrSweep{_fault.title()}-v0" not in gym.registry:
-        gym.register(f"RlbrSweep{_fault.title()}-v0", entry_point=FaultyEnv, kwargs={"fault": _fault})
 
 
 def write(tmp_path: Path, text: str, name: str = "spec.yaml") -> Path:
@@ -252,14 +222,14 @@ def test_interrupted_sweep_reruns_only_what_is_missing(tmp_path):
 
 def test_failing_runs_do_not_stop_the_sweep(tmp_path, capsys, test_envs_importable):
     spec = write(tmp_path, "name: faults\n"
-                 "envs: [test_sweep:RlbrSweepNan-v0, test_sweep:RlbrSweepCrash-v0, Pendulum-v1]\n"
+                 "envs: [faulty_envs:RlbrNan-v0, faulty_envs:RlbrCrash-v0, Pendulum-v1]\n"
                  "bags: [fixed:20]\nmethods: [uniform]\nseeds: [0]\nsteps: 300\n" + TINY)
     out = tmp_path / "out"
     args = ["sweep", str(spec), "--out", str(out), "--max-parallel", "2"]
     assert main(args) == 1
     err = capsys.readouterr().err
     nan, crash, fine = (run_dir(out, e, "fixed:20", "uniform") for e in
-                        ("test_sweep:RlbrSweepNan-v0", "test_sweep:RlbrSweepCrash-v0", "Pendulum-v1"))
+                        ("faulty_envs:RlbrNan-v0", "faulty_envs:RlbrCrash-v0", "Pendulum-v1"))
     assert "1 done, 2 failed" in err
     assert json.loads((fine / "summary.json").read_text())["status"] == "finished"
     assert "non-finite reward nan" in err  # the loop's own error, from its summary and its log

@@ -10,7 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -156,30 +155,12 @@ def test_existing_run_directory_needs_resume(tmp_path, capsys):
     assert main(["train", *flags, "--resume"]) == 0  # finished: nothing to do, nothing lost
 
 
-class NanRewardEnv(gym.Env):
-    """Pendulum-shaped env whose reward turns NaN at step 30."""
-
-    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
-    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t = 0
-        return np.zeros(3, np.float32), {}
-
-    def step(self, action):
-        self.t += 1
-        reward = np.nan if self.t == 30 else 1.0
-        return np.zeros(3, np.float32), reward, False, self.t >= 50, {}
-
-
 def test_nan_reward_is_one_error_line_and_keeps_the_run(tmp_path, capsys):
-    gym.register("RlbrTestNanReward-v0", entry_point=NanRewardEnv)
     flags = [*_flags(tmp_path, **{"--steps": "300", "--start-steps": "10"}),
-             "--env", "RlbrTestNanReward-v0"]
+             "--env", "faulty_envs:RlbrNan-v0"]
     assert main(["train", *flags]) == 2
     assert "non-finite reward nan" in _error_line(capsys)
-    directory = run_path(str(tmp_path), "RlbrTestNanReward-v0", "fixed:20", "uniform", 0)
+    directory = run_path(str(tmp_path), "faulty_envs:RlbrNan-v0", "fixed:20", "uniform", 0)
     assert json.loads((directory / "summary.json").read_text())["status"] == "failed"
     assert json.loads((directory / "checkpoint" / "checkpoint.json").read_text())["step"] == 29
 
