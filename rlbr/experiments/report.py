@@ -17,6 +17,7 @@ best is not tested and not bold. Unfinished, failed and missing runs are counted
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -29,6 +30,7 @@ import numpy as np
 import tyro
 
 from rlbr.errors import RlbrError
+from rlbr.train.config import TrainConfig, from_dict
 
 ALPHA = 0.05
 GRID = ("env", "bags", "method", "seed")
@@ -106,8 +108,19 @@ def gather(root: Path) -> list[RunRecord]:
     return found
 
 
+def _uses(method: str, section: str) -> bool:
+    """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none)."""
+    return section == "sac" or method == section or method.startswith(section + "-")
+
+
 def _settings(config: dict) -> dict:
-    flat, stack = {}, [("", {k: v for k, v in config.items() if k not in NOT_SETTINGS})]
+    """The run's settings, flattened: fields added to TrainConfig after the run was made count
+    as their defaults, and other methods' config sections are left out."""
+    with contextlib.suppress(RlbrError, TypeError):
+        config = dataclasses.asdict(from_dict(TrainConfig, config))
+    own = {k: v for k, v in config.items() if k not in NOT_SETTINGS
+           and (not isinstance(v, dict) or _uses(config["method"], k))}
+    flat, stack = {}, [("", own)]
     while stack:
         prefix, data = stack.pop()
         for key, value in data.items():
