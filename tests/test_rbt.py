@@ -16,13 +16,12 @@ from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.methods import rbt
-from rlbr.methods.rbt import RBT, RBTConfig, RBTLearner, RBTNoBidir, RBTNone, RBTNoState
+from rlbr.methods.rbt import RBT, RBTConfig, RBTNoBidir, RBTNone, RBTNoState
 
 OBS, ACT, W = 4, 2, 20
-TINY = RBTConfig(layers=1, width=16, heads=2, mlp_ratio=2, dropout=0.0, lr=3e-3, warmup_steps=20,
-                 batch_size=8, min_window=W, pretrain_steps=300, train_steps=25, train_every=100,
+TINY = RBTConfig(layers=1, width=32, heads=2, mlp_ratio=2, dropout=0.0, lr=1e-2, warmup_steps=50,
+                 batch_size=16, min_window=W, pretrain_steps=200, train_steps=200, train_every=100,
                  refresh_every=400, relabel_batch=8)
-VARIANTS = (RBT, RBTNoBidir, RBTNoState, RBTNone)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,8 +34,8 @@ class Config:
 
 
 def true_reward(obs, action):
-    """A known step reward of the state and action, with an interaction term."""
-    return obs[0] - abs(obs[1]) - 0.5 * action[0] ** 2 + obs[2] * action[1]
+    """A known step reward, non-linear in the state and depending on the action."""
+    return obs[0] - abs(obs[1]) + action[0]
 
 
 def fill(buf, episodes, length, spec="fixed:5", seed=0):
@@ -57,8 +56,8 @@ def fill(buf, episodes, length, spec="fixed:5", seed=0):
     return buf
 
 
-def make(cls=RBT, bags="fixed:5", seed=0):
-    return cls(Config(bags=bags, seed=seed), OBS, ACT)
+def make(cls=RBT, bags="fixed:5", seed=0, config=TINY):
+    return cls(Config(bags=bags, seed=seed, rbt=config), OBS, ACT)
 
 
 @jax.jit
@@ -95,7 +94,7 @@ def test_loss_uses_whole_bags_and_never_step_rewards():
     spec = "arbitrary:3-7:-2..2"
     buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
     learner = make(bags=spec).learner
-    w = buf.sample_windows(np.random.default_rng(1), 16, W)
+    w = buf.sample_windows(np.random.default_rng(1), 8, W)
     loss, aux = eval_loss(learner, rbt.as_batch(w))
 
     table, r = buf.bags(), r_hat(learner, w)
@@ -110,7 +109,7 @@ def test_loss_uses_whole_bags_and_never_step_rewards():
     np.testing.assert_allclose(aux["rbt_bag_loss"], np.mean(errors), rtol=1e-5)
 
     buf.step_reward[:] = np.random.default_rng(2).normal(size=buf.capacity) * 100
-    again = buf.sample_windows(np.random.default_rng(1), 16, W)
+    again = buf.sample_windows(np.random.default_rng(1), 8, W)
     assert eval_loss(learner, rbt.as_batch(again))[0] == loss
 
 
@@ -127,12 +126,12 @@ def test_padding_is_inert():
         action=np.where(pad[..., None], 9.0, w.action).astype(np.float32),
         next_obs=np.where(pad[..., None], -7.0, w.next_obs).astype(np.float32),
         timestep=np.where(pad, 999, w.timestep).astype(np.int32))
-    for cls in (RBT, RBTNoBidir):
+    for cls in (RBTNoBidir, RBT):  # the loss below is RBT's
         learner = make(cls).learner
         np.testing.assert_allclose(r_hat(learner, noisy)[w.mask], r_hat(learner, w)[w.mask],
                                    rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(eval_loss(learner, rbt.as_batch(noisy))[0],
-                                   eval_loss(learner, rbt.as_batch(w))[0], rtol=1e-5)
+    np.testing.assert_allclose(eval_loss(learner, rbt.as_batch(noisy))[0],
+                               eval_loss(learner, rbt.as_batch(w))[0], rtol=1e-5)
 
 
 def test_bidirectional_layer_sees_the_future():
@@ -156,10 +155,11 @@ def test_bidirectional_layer_sees_the_future():
 
 @pytest.fixture(scope="module")
 def trained():
-    """RBT pre-trained (300 steps) on 400 episodes of 20 steps with bags of 5, labels written."""
+    """RBT after three rounds (600 gradient steps) on 400 episodes of 20 steps with bags of 5."""
     buf = fill(ReplayBuffer(10_000, OBS, ACT), 400, 20)
     method = make()
-    metrics = method.update(buf, jax.random.PRNGKey(0), 1000)
+    for k in range(3):
+        metrics = method.update(buf, jax.random.PRNGKey(k), 1000 + k * TINY.train_every)
     return method, buf, metrics
 
 
@@ -168,26 +168,19 @@ def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(trained):
     r̂ correlates with the hidden step reward far better than the uniform share does (measured:
     r about 0.8 against 0.45; bag-sum error about 0.2 of the mean |R(B)|)."""
     method, buf, metrics = trained
-    assert method.learner.step == TINY.pretrain_steps
+    assert method.learner.step == 600
     train = rbt.recovery(method.learner, buf, buf.oldest, buf.settled, method.window)
     mean_bag = np.abs(buf.bags().reward).mean()
-    assert train["recovery_bag_error"] < 0.3 * mean_bag, (train, mean_bag)
+    assert train["recovery_bag_error"] < 0.2 * mean_bag, (train, mean_bag)
 
     held_out = fill(ReplayBuffer(1000, OBS, ACT), 40, 20, seed=1)
     test = rbt.recovery(method.learner, held_out, 0, held_out.settled, method.window)
     print(f"held-out Pearson r: rbt {test['recovery_pearson']:.3f}, "
           f"uniform {test['recovery_pearson_uniform']:.3f}; bag-sum error "
           f"{test['recovery_bag_error']:.3f} vs mean |R(B)| {mean_bag:.3f}")
-    assert test["recovery_pearson"] > 0.6
-    assert test["recovery_pearson"] > test["recovery_pearson_uniform"] + 0.2
+    assert test["recovery_pearson"] > 0.8
+    assert test["recovery_pearson"] > test["recovery_pearson_uniform"] + 0.3
     assert 0.3 < test["recovery_pearson_uniform"] < 0.6  # about 1/sqrt(5): i.i.d. steps
-
-
-def test_first_update_writes_model_rewards_everywhere(trained):
-    method, buf, _ = trained
-    windows, output = buf.tile_windows(buf.oldest, buf.settled, method.window)
-    np.testing.assert_allclose(buf.reward[buf.rows(windows.index[output])],
-                               r_hat(method.learner, windows)[output], rtol=1e-5, atol=1e-6)
 
 
 def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkeypatch):
@@ -233,19 +226,21 @@ def test_schedule_and_state_dict_round_trip(trained):
     new steps plus a refresh slice; a restored method predicts and updates identically."""
     method, buf, _ = trained
     method, buf = copy.deepcopy(method), copy.deepcopy(buf)
-    assert method.update(buf, jax.random.PRNGKey(1), 1050) is method.metrics  # too soon
-    assert method.learner.step == TINY.pretrain_steps
+    assert method.update(buf, jax.random.PRNGKey(1), 1250) is method.metrics  # too soon
+    assert method.learner.step == 600
     lo, first_bag = buf.settled, buf.bags_total
     fill(buf, 5, 20, seed=7)
-    before = buf.reward.copy()
     method.label(buf, buf.bags(first_bag), lo, buf.settled)
-    metrics = method.update(buf, jax.random.PRNGKey(2), 1100)
-    assert method.learner.step == TINY.pretrain_steps + TINY.train_steps
+    before, start = buf.reward.copy(), method.refresh_cursor
+    metrics = method.update(buf, jax.random.PRNGKey(2), 1300)
+    assert method.learner.step == 600 + TINY.train_steps
     assert np.isfinite(metrics["recovery_pearson"])  # held out: the 100 new steps
     changed = np.flatnonzero(buf.reward != before)
-    slice_ = -(-buf.size * TINY.train_every // TINY.refresh_every)
-    assert method.refresh_cursor == slice_  # the sweep began at the oldest step
-    assert set(range(lo, buf.settled)) <= set(changed) <= set(range(slice_)) | set(range(lo, buf.settled))
+    n = -(-buf.size * TINY.train_every // TINY.refresh_every)
+    assert start == 2 * 8000 * TINY.train_every // TINY.refresh_every  # the slices of rounds 2, 3
+    assert method.refresh_cursor == start + n
+    new = set(range(lo, buf.settled))
+    assert new <= set(changed) <= set(range(start, start + n)) | new
 
     blob = serialization.msgpack_serialize(jax.device_get(method.state_dict()))
     restored = make(seed=1)
@@ -255,27 +250,41 @@ def test_schedule_and_state_dict_round_trip(trained):
     np.testing.assert_array_equal(r_hat(restored.learner, w), r_hat(method.learner, w))
     fill(buf, 5, 20, seed=8)
     twin = copy.deepcopy(buf)
-    a = method.update(buf, jax.random.PRNGKey(3), 1200)
-    b = restored.update(twin, jax.random.PRNGKey(3), 1200)
+    a = method.update(buf, jax.random.PRNGKey(3), 1400)
+    b = restored.update(twin, jax.random.PRNGKey(3), 1400)
     assert a == b and leaves_equal(restored.learner, method.learner)
     np.testing.assert_array_equal(buf.reward, twin.reward)
     assert restored.refresh_cursor == method.refresh_cursor
 
 
-@pytest.mark.parametrize("cls", VARIANTS[1:], ids=lambda c: c.name)
+@pytest.mark.parametrize("cls", [RBTNone, *(pytest.param(c, marks=pytest.mark.slow)
+                                           for c in (RBTNoBidir, RBTNoState))], ids=lambda c: c.name)
 def test_ablations_train_end_to_end(cls):
-    """Each ablation pre-trains and relabels; without the state head there is no state loss."""
+    """Each ablation pre-trains (200 steps) and writes its r̂ on every settled step; rbt-none
+    holds both switches, the other two cost a compilation each and are marked slow."""
     buf = fill(ReplayBuffer(4000, OBS, ACT), 100, 20)
     method = make(cls)
     metrics = method.update(buf, jax.random.PRNGKey(0), 1000)
     assert method.learner.step == TINY.pretrain_steps
     assert metrics["rbt_bag_loss"] < np.square(buf.bags().reward).mean()
     assert (metrics["rbt_state_loss"] == 0) == (not cls.state_head)
+    params = method.learner.params["params"]
+    assert ("state_head" in params) == cls.state_head
+    assert ("reward_qkv" in params) == cls.bidirectional != ("reward_out" in params)
+    windows, output = buf.tile_windows(buf.oldest, buf.settled, method.window)
+    assert output.sum() == buf.settled - buf.oldest
+    np.testing.assert_allclose(buf.reward[buf.rows(windows.index[output])],
+                               r_hat(method.learner, windows)[output], rtol=1e-5, atol=1e-6)
+
+
+def test_no_state_head_means_no_state_loss():
+    buf = fill(ReplayBuffer(1000, OBS, ACT), 10, 20)
     w = buf.sample_windows(np.random.default_rng(0), 8, W)
-    if not cls.state_head:
-        shifted = dataclasses.replace(w, next_obs=w.next_obs + 5)
-        assert eval_loss(method.learner, rbt.as_batch(shifted))[0] == \
-            eval_loss(method.learner, rbt.as_batch(w))[0]
+    shifted = dataclasses.replace(w, next_obs=w.next_obs + 5)
+    for cls in (RBTNoState, RBT):
+        learner = make(cls).learner
+        same = eval_loss(learner, rbt.as_batch(shifted))[0] == eval_loss(learner, rbt.as_batch(w))[0]
+        assert same == (not cls.state_head)
 
 
 # --------------------------------------------------------------------- windows

@@ -92,16 +92,25 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240) -> None:
         time.sleep(0.05)
 
 
+def _wait_for_row(csv_path: Path, env_step: int, proc: subprocess.Popen) -> None:
+    deadline = time.time() + 240
+    while not (csv_path.exists() and f"\n{env_step}," in csv_path.read_text()):
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() < deadline, f"{csv_path} never reached step {env_step}"
+        time.sleep(0.01)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM])
 def test_interrupted_run_resumes_to_the_same_result(tmp_path, signum):
     """Kill a run mid-episode after its first checkpoint; resuming it gives the eval.csv of a run
     that was never interrupted."""
-    whole = _cli(["--out", "whole", *TINY_FLAGS], tmp_path)
-    cut = _cli(["--out", "cut", *TINY_FLAGS], tmp_path)
+    flags = _flags(Path("."), **{"--steps": "3000"})[2:]
+    whole = _cli(["--out", "whole", *flags], tmp_path)
+    cut = _cli(["--out", "cut", *flags], tmp_path)
     cut_dir = run_path(str(tmp_path / "cut"), "Pendulum-v1", "fixed:20", "uniform", 0)
     _wait_for(cut_dir / "checkpoint" / "checkpoint.json", cut)
-    if signum == signal.SIGTERM:
-        time.sleep(1.0)  # let it run past the checkpoint: SIGTERM must write its own
+    if signum == signal.SIGTERM:  # past the periodic checkpoint: SIGTERM must write its own
+        _wait_for_row(cut_dir / "train.csv", 300, cut)
     cut.send_signal(signum)
     _, err = cut.communicate(timeout=120)
     if signum == signal.SIGTERM:
@@ -110,13 +119,13 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path, signum):
     else:
         assert cut.returncode == -signal.SIGKILL
     assert not (cut_dir / "summary.json").exists()
-    resumed = _cli(["--out", "cut", "--resume", *TINY_FLAGS], tmp_path)
+    resumed = _cli(["--out", "cut", "--resume", *flags], tmp_path)
     assert resumed.wait(timeout=300) == 0, resumed.communicate()
     assert whole.wait(timeout=300) == 0, whole.communicate()
     whole_dir = run_path(str(tmp_path / "whole"), "Pendulum-v1", "fixed:20", "uniform", 0)
     assert (cut_dir / "eval.csv").read_text() == (whole_dir / "eval.csv").read_text()
     steps = [int(r["env_step"]) for r in read_csv(cut_dir / "train.csv")]
-    assert steps == list(range(100, 1501, 100))  # no row lost or repeated across the resume
+    assert steps == list(range(100, 3001, 100))  # no row lost or repeated across the resume
 
 
 def _error_line(capsys) -> str:

@@ -8,7 +8,8 @@ next-state loss), and SAC trains on r̂. Departures from the authors' code, all 
   step rewards; overlapping bags each give their own term, gap steps get no target;
 - the same windows (bag-aligned, within one episode, episode timesteps, padded and masked) serve
   training and relabelling, and relabelling uses every output of one forward pass per window;
-- tokens are s_t, a_t and both heads read the a_t token (see rlbr.methods.transformer);
+- tokens are s_t then a_t, and both heads read the two outputs of step t, which have seen
+  s_0..s_t and a_0..a_t (see rlbr.methods.transformer);
 - the bidirectional layer scales q·k by 1/sqrt(d), as the paper writes;
 - weight decay skips biases and LayerNorm scales.
 
@@ -29,7 +30,6 @@ first trained and the model's r̂ afterwards, so SAC never sees unlabelled steps
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Any
 
@@ -52,7 +52,7 @@ INIT_STREAM = 5
 
 @dataclasses.dataclass(frozen=True)
 class RBTConfig:
-    """RBT hyper-parameters. The defaults are ours, sized for a CPU; `PAPER` below holds the
+    """RBT hyper-parameters. The defaults are ours, sized for a 2-core CPU; `PAPER` holds the
     published ones. Sources: [P] paper, [C] authors' code, [I] ours."""
 
     layers: int = 2
@@ -63,12 +63,14 @@ class RBTConfig:
     """Causal attention heads ([P]: 4, [C]: 1)."""
     mlp_ratio: int = 4
     """MLP inner width / width ([C]: 1024 / 256)."""
-    dropout: float = 0.1
-    """Embedding, attention and residual dropout ([P][C]: 0.1)."""
+    dropout: float = 0.0
+    """Embedding, attention and residual dropout ([P][C]: 0.1). Ours is 0: on Hopper data it
+    gave the same held-out Pearson r and a lower bag-sum error after 800 steps, at less cost."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
-    lr: float = 3e-4
-    """Peak learning rate, reached after the linear warm-up ([P]: 1e-4)."""
+    lr: float = 1e-3
+    """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Ours: on Hopper data
+    held-out r after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
     weight_decay: float = 1e-4
     """AdamW weight decay on kernels and the timestep table ([P][C]: 1e-4)."""
     warmup_steps: int = 100
@@ -80,27 +82,30 @@ class RBTConfig:
     batch_size: int = 32
     """Windows per gradient step ([P][C]: 64)."""
     min_window: int = 100
-    """Shortest window, in steps, and the unit W grows by for whole-episode bags."""
+    """Shortest window, in steps, and the unit W grows by for whole-episode bags ([C]: train 500,
+    relabel 100)."""
     max_episode_steps: int = 1000
     """Episode-length cap: the longest window and the timestep table (this + 1 rows)."""
     pretrain_steps: int = 500
     """Gradient steps of the first fit."""
     train_every: int = 1000
     """Env steps between training rounds."""
-    train_steps: int = 50
-    """Gradient steps per round (one jitted lax.scan)."""
+    train_steps: int = 20
+    """Gradient steps per round (one jitted lax.scan). 20 x 32 windows per 1000 env steps is the
+    paper's data rate (10 x 64); on this CPU it costs about 0.35x the 1000 SAC updates."""
     refresh_every: int = 20_000
     """Env steps in which the rolling refresh relabels every live settled step once."""
-    relabel_batch: int = 256
-    """Windows per forward pass when relabelling."""
+    relabel_batch: int = 64
+    """Windows per forward pass when relabelling (64 ran 20% faster than 256 on this CPU)."""
 
 
 PAPER = RBTConfig(
-    layers=3, width=256, heads=4, lr=1e-4, weight_decay=1e-4, warmup_steps=100, batch_size=64,
+    layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_every=1000,
 )
-"""[P] 3 x 256, 4 heads, batch 64, lr 1e-4 (constant after the 100-step warm-up; the paper names
-no decay), 500-step training windows. "100 pre-training iterations, then 10 after each new
+"""[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
+warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to
+1e-4), 500-step training windows. "100 pre-training iterations, then 10 after each new
 trajectory" and "10,000 total gradient steps" agree when an iteration is one gradient step and a
 trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
 1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C]."""
@@ -133,9 +138,10 @@ class RBTLearner(struct.PyTreeNode):
     config: RBTConfig = struct.field(pytree_node=False)
 
     @classmethod
-    @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5, 6))
     def create(cls, key: jax.Array, obs_dim: int, act_dim: int, config: RBTConfig,
                bidirectional: bool = True, state_head: bool = True) -> RBTLearner:
+        """Eager, not jitted: a jitted init inlines one PRNG program per parameter, which took
+        longer to compile than the eager ops (shared by every variant) take to run."""
         model = RewardBagTransformer(
             obs_dim=obs_dim, width=config.width, layers=config.layers, heads=config.heads,
             mlp_ratio=config.mlp_ratio, dropout=config.dropout,
@@ -213,7 +219,7 @@ def predict(learner: RBTLearner, obs, action, timestep, mask) -> jax.Array:
 # --------------------------------------------------------------------- numpy side: windows in, rewards out
 
 
-def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 256) -> np.ndarray:
+def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> np.ndarray:
     """r̂ (B, W) of any number of windows, one forward pass per window, `batch` windows per call.
     The last call is padded with empty windows to a power of two (>= 8) to bound compilations."""
     n = len(windows.index)
@@ -229,7 +235,7 @@ def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 256) -> 
 
 
 def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
-            batch: int = 256) -> int:
+            batch: int = 64) -> int:
     """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
     pass per tiled window; returns the number of steps written."""
     windows, output = buffer.tile_windows(lo, hi, length)
@@ -260,7 +266,7 @@ def uniform_share(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
 
 
 def recovery(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
-             batch: int = 256) -> dict[str, float]:
+             batch: int = 64) -> dict[str, float]:
     """How well r̂ recovers the hidden step reward on the live settled steps in [lo, hi), from
     the same tiled windows as relabelling: Pearson r of r̂ (and of the uniform share, for
     reference) with buffer.step_reward, and the mean |Σ_B r̂ - R(B)| over the whole bags of

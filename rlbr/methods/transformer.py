@@ -67,8 +67,10 @@ class RewardBagTransformer(nn.Module):
     def __call__(self, obs, action, timestep, mask, deterministic: bool = True):
         batch, length = mask.shape
         d = self.width
-        time = nn.Embed(self.max_timestep + 1, d)(jnp.clip(timestep, 0, self.max_timestep))
-        s, a = nn.Dense(d)(obs) + time, nn.Dense(d)(action) + time
+        time = nn.Embed(self.max_timestep + 1, d, name="timestep_embed")(
+            jnp.clip(timestep, 0, self.max_timestep))
+        s = nn.Dense(d, name="obs_embed")(obs) + time
+        a = nn.Dense(d, name="action_embed")(action) + time
         x = jnp.stack([s, a], axis=2).reshape(batch, 2 * length, d)  # s_0, a_0, s_1, a_1, ...
         x = nn.Dropout(self.dropout, deterministic=deterministic)(nn.LayerNorm()(x))
         token_mask = jnp.repeat(mask, 2, axis=1)
@@ -79,11 +81,12 @@ class RewardBagTransformer(nn.Module):
         h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)  # [out(s_t); out(a_t)]
 
         if self.bidirectional:
-            q, k, v = jnp.split(nn.Dense(2 * d + 1)(h), [d, 2 * d], axis=-1)
+            q, k, v = jnp.split(nn.Dense(2 * d + 1, name="reward_qkv")(h), [d, 2 * d], axis=-1)
             logits = jnp.einsum("bqd,bkd->bqk", q, k) / math.sqrt(d)
             logits = jnp.where(mask[:, None, :], logits, BIG_NEG)
             reward = jnp.einsum("bqk,bk->bq", jax.nn.softmax(logits, axis=-1), v[..., 0])
         else:
-            reward = nn.Dense(1)(nn.relu(nn.Dense(max(d // 2, 1))(h)))[..., 0]
-        next_obs = nn.Dense(self.obs_dim)(h) if self.state_head else None
+            hidden = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(h))
+            reward = nn.Dense(1, name="reward_out")(hidden)[..., 0]
+        next_obs = nn.Dense(self.obs_dim, name="state_head")(h) if self.state_head else None
         return reward, next_obs
