@@ -3,7 +3,8 @@
 #   Pendulum-v1, traj bags, 5 seeds, 20k steps (eval every 1000 steps);
 #   Hopper-v5, fixed:100 bags, 3 seeds, 100k steps (eval every 5000 steps).
 # Every run is `rlbr train ... --resume`, so rerunning this script continues unfinished runs from
-# their checkpoints and skips finished ones. Two workers, each pinned to one core.
+# their checkpoints and skips finished ones. Two workers, each pinned to one core, niced so the
+# machine stays usable.
 # Usage: OUT=/path/to/runs bash benchmarks/issue3_learning.sh
 set -u
 OUT=${OUT:-runs/issue3}
@@ -19,7 +20,7 @@ jobs() {
 worker() {  # worker CORE: runs every other job of the list
   jobs | awk -v w="$1" 'NR % 2 == w' | while read -r args; do
     echo "$(date -u +%FT%TZ) core $1: rlbr train $args"
-    taskset -c "$1" rlbr train $args --out "$OUT" --resume --no-progress > /dev/null 2>&1 \
+    nice -n 10 taskset -c "$1" rlbr train $args --out "$OUT" --resume --no-progress > /dev/null 2>&1 \
       || echo "$(date -u +%FT%TZ) core $1: FAILED: $args"
   done
 }
