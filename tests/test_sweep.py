@@ -116,10 +116,6 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
     specs = sorted((REPO / "experiments").glob("*.yaml"))
     assert {p.stem for p in specs} == set(expected)
     for path in specs:
-        if path.stem == "sensitivity" and "rbt" not in TrainConfig.__dataclass_fields__:
-            with pytest.raises(RlbrError, match=r"sensitivity.yaml:\d+: vary.rbt.min_window: unknown"):
-                load_sweep(path)
-            continue
         sweep = load_sweep(path, tmp_path)
         assert len(sweep.runs) == expected[path.stem], path
         assert set(sweep.missing) <= set(PAPER_METHODS) - set(METHODS)

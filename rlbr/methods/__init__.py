@@ -7,6 +7,8 @@
 | uniform   | simple.py | R(B)/|B| on every step of the bag                    |
 | ircr      | ircr.py   | R(B) on every step, min-max normalised (RLBR's IRCR) |
 | rrd       | rrd.py    | r̂(s, a, s') of a randomized-return-decomposition MLP  |
+| rbt       | rbt.py    | r̂(s_t, a_t) of the Reward Bag Transformer            |
+| rbt-nobidir, rbt-nostate, rbt-none | rbt.py | the RBT ablations               |
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ from __future__ import annotations
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method
 from rlbr.methods.ircr import IRCR
+from rlbr.methods.rbt import RBT, RBTNoBidir, RBTNone, RBTNoState
 from rlbr.methods.rrd import RRD
 from rlbr.methods.simple import BagEnd, Oracle, Uniform
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (Oracle, BagEnd, Uniform, IRCR, RRD)}
+METHODS: dict[str, type[Method]] = {m.name: m for m in (
+    Oracle, BagEnd, Uniform, IRCR, RRD, RBT, RBTNoBidir, RBTNoState, RBTNone)}
 
 
 def make_method(config, obs_dim: int, act_dim: int) -> Method:

@@ -43,6 +43,7 @@ from rlbr.agents import sac
 from rlbr.bags import parse_bags
 from rlbr.buffer import ReplayBuffer, Windows
 from rlbr.errors import RlbrError
+from rlbr.methods.diagnostics import pearson
 from rlbr.methods.simple import Uniform
 from rlbr.methods.transformer import RewardBagTransformer
 
@@ -242,13 +243,6 @@ def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length:
     reward = predict_windows(learner, windows, batch)
     buffer.write_rewards(windows.index[output], reward[output])
     return int(output.sum())
-
-
-def pearson(x: np.ndarray, y: np.ndarray) -> float:
-    """Pearson correlation; nan when either side is constant or there are < 2 points."""
-    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
-        return math.nan
-    return float(np.corrcoef(x, y)[0, 1])
 
 
 def uniform_share(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:

@@ -10,6 +10,8 @@ import typing
 
 from rlbr.agents.sac import SACConfig
 from rlbr.errors import RlbrError
+from rlbr.methods import rbt
+from rlbr.methods.rbt import RBTConfig
 from rlbr.methods.rrd import RRDConfig
 
 
@@ -49,12 +51,14 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     sac: SACConfig = SACConfig()
     rrd: RRDConfig = RRDConfig()
+    rbt: RBTConfig = RBTConfig()
+    """Shared by rbt and its ablations (rbt-nobidir, rbt-nostate, rbt-none)."""
 
 
 PROFILES = {
     "default": {},
     # methods.md §3.5 and §5: 1e4 random steps, bursts of 1000 updates every 1000 steps, 1e6 steps.
-    "paper": {"steps": 1_000_000, "start_steps": 10_000, "update_every": 1000},
+    "paper": {"steps": 1_000_000, "start_steps": 10_000, "update_every": 1000, "rbt": rbt.PAPER},
 }
 
 
