@@ -15,7 +15,7 @@ import pytest
 
 from rlbr.agents.sac import SACConfig
 from rlbr.cli import main
-from rlbr.methods import METHODS
+from rlbr.methods import METHODS, Method
 from rlbr.train.config import TrainConfig
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, run_path
@@ -67,6 +67,14 @@ def test_every_method_trains_end_to_end(tmp_path, method):
     spec = json.loads((run_dir(config) / "spec.json").read_text())
     assert spec["config"]["method"] == method and "jax" in spec["versions"]
     assert list((run_dir(config) / "tb").iterdir())
+    case_study = run_dir(config) / "redistribution.npz"
+    assert case_study.exists() == (METHODS[method].predict is not Method.predict)
+    if case_study.exists():  # the latest whole episode (Pendulum: 200 steps), its r̂ and bags
+        data = np.load(case_study)
+        assert data["step_reward"].shape == data["predicted"].shape == (200,)
+        assert np.isfinite(data["predicted"]).all() and int(data["env_step"]) == 400
+        for start, end, reward in data["bags"]:
+            assert np.isclose(data["step_reward"][int(start):int(end) + 1].sum(), reward, atol=1e-3)
 
 
 def test_pendulum_learns_with_dense_bags(tmp_path):

@@ -27,6 +27,10 @@ class Method:
         self.obs_dim, self.act_dim = obs_dim, act_dim
 
     # --- rewards -------------------------------------------------------------------------
+    def attach(self, buffer: ReplayBuffer) -> None:
+        """The loop's replay buffer, handed over when the loop creates or restores it: for
+        methods whose acting reads the stored episode (HC's position in the interval)."""
+
     def label(self, buffer: ReplayBuffer, bags: BagTable, lo: int, hi: int) -> None:
         """Write rewards for the bags that just closed and the steps that just settled
         (absolute [lo, hi))."""
@@ -34,6 +38,11 @@ class Method:
     def update(self, buffer: ReplayBuffer, key: jax.Array, env_step: int) -> dict[str, float]:
         """Train the reward model on the buffer's bags and refresh labels; returns metrics."""
         return {}
+
+    def predict(self, buffer: ReplayBuffer, lo: int, hi: int) -> np.ndarray | None:
+        """The learned r̂ of the live settled absolute steps [lo, hi), for diagnostics and the
+        case-study plot; None for methods that learn no per-step reward."""
+        return None
 
     def reward_affine(self) -> tuple[float, float]:
         """(scale, shift) applied to the reward column when SAC samples it."""

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from rlbr.buffer import BagTable
+from rlbr.buffer import BagTable, ReplayBuffer
 
 RECOVERY_METRICS = ("recovery_pearson", "recovery_bag_error")
 
@@ -37,3 +37,34 @@ def recovery(predicted: np.ndarray, step_reward: np.ndarray, bags: BagTable,
     errors = np.abs(sums - bags.reward[inside])
     return {"recovery_pearson": pearson(predicted, step_reward),
             "recovery_bag_error": float(errors.mean()) if errors.size else math.nan}
+
+
+def latest_episode(buffer: ReplayBuffer) -> tuple[int, int] | None:
+    """Absolute [start, end] of the latest episode that is complete, settled and wholly live."""
+    idx = np.arange(buffer.oldest, buffer.settled)
+    rows = buffer.rows(idx)
+    ends = idx[buffer.terminated[rows] | buffer.truncated[rows]]
+    if not len(ends):
+        return None
+    end = int(ends[-1])
+    start = end - int(buffer.step[buffer.rows(end)])
+    return (start, end) if start >= buffer.oldest else None
+
+
+def episode_redistribution(method, buffer: ReplayBuffer) -> dict[str, np.ndarray] | None:
+    """For the case-study plot (rlbr.experiments.plots.redistribution): along the latest
+    complete episode, the hidden step reward, the method's r̂ and the episode's bags (start, end
+    in episode steps, reward); None when the method learns no r̂ or no episode is complete."""
+    episode = latest_episode(buffer)
+    if episode is None:
+        return None
+    start, end = episode
+    predicted = method.predict(buffer, start, end + 1)
+    if predicted is None:
+        return None
+    table = buffer.bags()
+    inside = (table.start >= start) & (table.end <= end)
+    bags = np.stack([table.start[inside] - start, table.end[inside] - start,
+                     table.reward[inside]], axis=1)
+    return {"step_reward": buffer.step_reward[buffer.rows(np.arange(start, end + 1))],
+            "predicted": np.asarray(predicted, np.float32), "bags": bags}

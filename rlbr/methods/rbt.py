@@ -335,6 +335,13 @@ class RBT(Uniform):
         self.metrics = {**metrics, **held_out}
         return self.metrics
 
+    def predict(self, buffer, lo, hi):
+        windows, output = buffer.tile_windows(lo, hi, self.window)
+        reward = predict_windows(self.learner, windows, self.rbt.relabel_batch)
+        out = np.zeros(hi - lo, np.float32)
+        out[windows.index[output] - lo] = reward[output]
+        return out
+
     def _fit_window(self, longest: int) -> None:
         """Grow W to hold the longest settled bag (only whole-episode bags can need it)."""
         c = self.rbt

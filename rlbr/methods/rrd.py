@@ -290,6 +290,9 @@ class RRD(Method):
         predicted = predict_steps(self.learner, buffer, idx)
         return recovery(predicted, buffer.step_reward[buffer.rows(idx)], table, lo)
 
+    def predict(self, buffer, lo, hi):
+        return predict_steps(self.learner, buffer, np.arange(lo, hi))
+
     def update_agent(self, agent, mirror, buffer, num_updates):
         return update_sac(agent, self.learner, mirror.arrays, mirror.oldest, mirror.settled,
                           mirror.capacity, num_updates)

@@ -10,6 +10,7 @@ from a reset seeded by (seed, episode index), so a resumed run lands where an un
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import signal
@@ -23,7 +24,9 @@ from rlbr.bags import parse_bags
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.envs import make_env
 from rlbr.errors import RlbrError
+from rlbr.fileio import write_atomic
 from rlbr.methods import make_method
+from rlbr.methods.diagnostics import episode_redistribution
 from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig, from_dict
 from rlbr.train.rundir import CsvLog, run_path, spec_record, write_json
@@ -71,6 +74,7 @@ class Trainer:
         self.buffer = ReplayBuffer(min(c.buffer_size, c.steps), obs_dim, act_dim)
         self.mirror = DeviceMirror(self.buffer)
         self.method = make_method(c, obs_dim, act_dim)
+        self.method.attach(self.buffer)
         key = jax.random.PRNGKey(c.seed)
         self.key, agent_key = jax.random.split(key)
         self.agent = self.method.create_agent(agent_key)
@@ -97,6 +101,7 @@ class Trainer:
 
         if resume and checkpoint.exists(self.dir):
             checkpoint.restore(self)
+            self.method.attach(self.buffer)
             self._replay_current_episode()
         else:
             self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, 0, 0))
@@ -235,7 +240,13 @@ class Trainer:
                     unit="step", dynamic_ncols=True, desc=f"{self.config.method} {self.config.env}")
 
     def save_checkpoint(self) -> None:
+        """The checkpoint, then the case-study data of its model (a diagnostic, not state)."""
         checkpoint.save(self)
+        redistribution = episode_redistribution(self.method, self.buffer)
+        if redistribution is not None:
+            data = io.BytesIO()
+            np.savez(data, env_step=self.step, **redistribution)
+            write_atomic(self.dir / "redistribution.npz", data.getvalue())
 
 
 def evaluate(method, agent, envs, seed: int) -> np.ndarray:
