@@ -295,11 +295,13 @@ def test_window_length_follows_the_protocol():
     assert make(bags="fixed:100").window == 100
     assert make(bags="range:10-70").window == 70
     assert make(bags="arbitrary:5-30:-3..3").window == 30
-    method = make(bags="traj")
+    method, buf = make(bags="traj"), ReplayBuffer(3000, OBS, ACT)
     assert method.window == W
-    method._fit_window(45)
-    assert method.window == 60  # grown in multiples of min_window
-    method._fit_window(30)
+    with pytest.raises(RlbrError, match="no settled bag"):
+        method.fit(buf, np.random.default_rng(0), 1)
+    method.fit(fill(buf, 1, 45, "traj"), np.random.default_rng(0), 1)
+    assert method.window == 60  # grown in multiples of min_window to the longest settled bag
+    method.fit(fill(buf, 1, 30, "traj"), np.random.default_rng(0), 1)
     assert method.window == 60  # never shrinks
     with pytest.raises(RlbrError, match="max_episode_steps"):
-        method._fit_window(TINY.max_episode_steps + 1)
+        method.fit(fill(buf, 1, TINY.max_episode_steps + 1, "traj"), np.random.default_rng(0), 1)

@@ -316,16 +316,13 @@ class RBT(Uniform):
         c = self.rbt
         if self.trained and env_step - self.last_train < c.train_every:
             return self.metrics
-        table = buffer.bags()
-        settled = table.end < buffer.settled
-        if not settled.any():
+        if not self._fit_window(buffer):
             return self.metrics
-        self._fit_window(int((table.end - table.start)[settled].max()) + 1)
         held_out = (recovery(self.learner, buffer, self.fresh_cursor, buffer.settled, self.window,
                              c.relabel_batch) if self.trained
                     else dict.fromkeys(RECOVERY_METRICS, math.nan))
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
-        metrics = self._train(buffer, rng, c.train_steps if self.trained else c.pretrain_steps)
+        metrics = self.fit(buffer, rng, c.train_steps if self.trained else c.pretrain_steps)
         if self.trained:
             self._relabel(buffer, self.fresh_cursor, buffer.settled)
             self._refresh(buffer)
@@ -342,17 +339,26 @@ class RBT(Uniform):
         out[windows.index[output] - lo] = reward[output]
         return out
 
-    def _fit_window(self, longest: int) -> None:
-        """Grow W to hold the longest settled bag (only whole-episode bags can need it)."""
-        c = self.rbt
+    def _fit_window(self, buffer: ReplayBuffer) -> bool:
+        """Grow W to hold the longest settled bag (only whole-episode bags can need it); False
+        when no bag has settled yet."""
+        c, table = self.rbt, buffer.bags()
+        settled = table.end < buffer.settled
+        if not settled.any():
+            return False
+        longest = int((table.end - table.start)[settled].max()) + 1
         if longest > c.max_episode_steps:
             raise RlbrError(f"rbt: a bag of {longest} steps is longer than the longest window, "
                             f"max_episode_steps = {c.max_episode_steps}; raise it")
         if longest > self.window:
             self.window = min(-(-longest // c.min_window) * c.min_window, c.max_episode_steps)
+        return True
 
-    def _train(self, buffer: ReplayBuffer, rng: np.random.Generator, steps: int) -> dict[str, float]:
-        """`steps` gradient steps, in scans of at most `train_steps`, on freshly drawn windows."""
+    def fit(self, buffer: ReplayBuffer, rng: np.random.Generator, steps: int) -> dict[str, float]:
+        """`steps` gradient steps, in scans of at most `train_steps`, on freshly drawn windows
+        (also offline: benchmarks/reward_recovery.py)."""
+        if not self._fit_window(buffer):
+            raise RlbrError("rbt: no settled bag to train on")
         c, sums = self.rbt, {}
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
