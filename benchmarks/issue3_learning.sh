@@ -17,11 +17,13 @@ jobs() {
     echo "--env Hopper-v5 --bags fixed:100 --method $m --seed $seed --steps 100000"
   done; done
 }
+mkdir -p "$OUT/logs"
 worker() {  # worker CORE: runs every other job of the list
   jobs | awk -v w="$1" 'NR % 2 == w' | while read -r args; do
+    log="$OUT/logs/$(echo "$args" | tr -c 'A-Za-z0-9.:-' '_').log"
     echo "$(date -u +%FT%TZ) core $1: rlbr train $args"
-    nice -n 10 taskset -c "$1" rlbr train $args --out "$OUT" --resume --no-progress > /dev/null 2>&1 \
-      || echo "$(date -u +%FT%TZ) core $1: FAILED: $args"
+    nice -n 10 taskset -c "$1" rlbr train $args --out "$OUT" --resume --no-progress >> "$log" 2>&1 \
+      || echo "$(date -u +%FT%TZ) core $1: FAILED ($log): $args"
   done
 }
 worker 0 & worker 1 & wait
