@@ -82,9 +82,10 @@ def _read_meta(d: Path) -> dict:
     return meta
 
 
-def restore(trainer) -> None:
-    """Load a verified checkpoint into `trainer`; on any fault nothing of the trainer changes."""
-    d = _dir(trainer)
+def load(run_dir: Path) -> tuple[dict, dict, ReplayBuffer]:
+    """The verified checkpoint of a run directory: its metadata, state (agent and method state
+    dicts) and replay buffer; for `restore` and for offline use (benchmarks, diagnostics)."""
+    d = Path(run_dir) / "checkpoint"
     meta = _read_meta(d)
     try:
         blob = (d / meta["state_file"]).read_bytes()
@@ -93,7 +94,13 @@ def restore(trainer) -> None:
     if zlib.crc32(blob) != meta["state_crc32"]:
         raise RlbrError(f"checkpoint {d}: {meta['state_file']} fails its checksum; refusing it")
     buffer = ReplayBuffer.load(d / "buffer", meta["buffer_save"])
-    state = serialization.msgpack_restore(blob)
+    return meta, serialization.msgpack_restore(blob), buffer
+
+
+def restore(trainer) -> None:
+    """Load a verified checkpoint into `trainer`; on any fault nothing of the trainer changes."""
+    d = _dir(trainer)
+    meta, state, buffer = load(trainer.dir)
     try:
         agent = serialization.from_state_dict(trainer.agent, state["agent"])
     except (KeyError, ValueError, TypeError) as e:

@@ -1,0 +1,173 @@
+"""Offline reward-recovery benchmark (issue 5): how well does each model's r̂ match the hidden
+step reward on held-out episodes, at several bag lengths?
+
+Data: the replay buffer of a run's checkpoint (e.g. an `oracle` Hopper-v5 run: random steps,
+then partly trained behaviour). Its complete episodes are split into training and held-out ones
+(every `--holdout`-th episode is held out) and re-cut into bags of each protocol from the hidden
+step rewards, exactly as the bagged-reward wrapper cuts them. Models train on the training
+episodes' bags only; Pearson r and the mean |Σ_B r̂ − R(B)| are measured on the held-out ones.
+
+Models: `uniform` (R(B)/|B| on each step), `linear` (least squares of bag sums on the features
+obs, action, action², next_obs − obs, 1: the anchor), `rrd`, `rbt` and its three ablations, each
+with its default configuration (TrainConfig defaults) and the gradient steps given.
+
+    python benchmarks/reward_recovery.py RUN_DIR --bags fixed:25 fixed:100 traj --out results.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from rlbr.bags import BagCutter, parse_bags
+from rlbr.buffer import ReplayBuffer
+from rlbr.methods import METHODS
+from rlbr.methods import rrd as rrd_lib
+from rlbr.methods.diagnostics import recovery
+from rlbr.train import checkpoint
+from rlbr.train.config import TrainConfig
+
+RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
+
+
+def complete_episodes(buffer: ReplayBuffer) -> list[np.ndarray]:
+    """Absolute indices of each complete, wholly live episode, oldest first."""
+    idx = np.arange(buffer.oldest, buffer.settled)
+    rows = buffer.rows(idx)
+    ends = idx[buffer.terminated[rows] | buffer.truncated[rows]]
+    starts = ends - buffer.step[buffer.rows(ends)]
+    return [np.arange(s, e + 1) for s, e in zip(starts, ends) if s >= buffer.oldest]
+
+
+def bagged_copy(source: ReplayBuffer, episodes: list[np.ndarray], bags: str) -> ReplayBuffer:
+    """The episodes in a fresh buffer, cut into bags of `bags` from their step rewards."""
+    spec = parse_bags(bags)
+    out = ReplayBuffer(sum(len(e) for e in episodes), source.obs_dim, source.act_dim)
+    for k, steps in enumerate(episodes):
+        rows = source.rows(steps)
+        first = out.add_batch(source.obs[rows], source.action[rows], source.next_obs[rows],
+                              source.step_reward[rows], source.terminated[rows],
+                              source.truncated[rows], np.full(len(steps), k),
+                              np.arange(len(steps)))[0]
+        cutter = BagCutter(spec, 0, k)
+        for t, r in enumerate(source.step_reward[rows]):
+            for bag in cutter.step(float(r), t == len(steps) - 1):
+                out.add_bag(first + bag.start, first + bag.end, bag.reward)
+        out.mark_settled(first + len(steps))
+    return out
+
+
+def features(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
+    rows = buffer.rows(idx)
+    a = buffer.action[rows]
+    return np.concatenate([buffer.obs[rows], a, a * a, buffer.next_obs[rows] - buffer.obs[rows],
+                           np.ones((len(idx), 1), np.float32)], axis=1).astype(np.float64)
+
+
+def linear_anchor(train: ReplayBuffer) -> np.ndarray:
+    """Weights w with Σ_B φ·w ≈ R(B) in least squares (a tiny ridge keeps it well posed)."""
+    phi = features(train, np.arange(train.oldest, train.settled))
+    table = train.bags()
+    cs = np.concatenate([np.zeros((1, phi.shape[1])), np.cumsum(phi, axis=0)])
+    bag_phi = cs[table.end - train.oldest + 1] - cs[table.start - train.oldest]
+    gram = bag_phi.T @ bag_phi + 1e-6 * np.eye(phi.shape[1])
+    return np.linalg.solve(gram, bag_phi.T @ table.reward.astype(np.float64))
+
+
+def uniform_share(buffer: ReplayBuffer) -> np.ndarray:
+    out = np.zeros(buffer.size)
+    table = buffer.bags()
+    steps, segment = buffer.bag_steps(table.id)
+    np.add.at(out, steps - buffer.oldest, (table.reward / (table.end - table.start + 1))[segment])
+    return out
+
+
+def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int, seed: int):
+    """The named method's reward model fitted on `train`; returns the method (it predicts)."""
+    method = METHODS[name](dataclasses.replace(config, method=name, seed=seed), train.obs_dim,
+                           train.act_dim)
+    rng = np.random.default_rng(seed)
+    if name in RBT_VARIANTS:
+        method.fit(train, rng, steps)
+    else:  # rrd: the same gradient steps its update bursts take, `steps` of them
+        c, table = method.rrd, rrd_lib.settled_bags(train)
+        for done in range(0, steps, c.scan_steps):
+            n = min(c.scan_steps, steps - done)
+            batches = rrd_lib.sample_bags(train, table, rng, (n, c.bags_per_step), c.sample_size,
+                                          c.length_weighted)
+            method.learner, _ = rrd_lib.update(method.learner, batches)
+    return method
+
+
+def score(predicted: np.ndarray, test: ReplayBuffer) -> dict[str, float]:
+    truth = test.step_reward[test.rows(np.arange(test.oldest, test.settled))]
+    return recovery(predicted, truth, test.bags(), test.oldest)
+
+
+def git_sha() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="run directory whose checkpoint holds the data")
+    parser.add_argument("--bags", nargs="+", default=["fixed:25", "fixed:100", "traj"])
+    parser.add_argument("--models", nargs="+",
+                        default=["uniform", "linear", "rrd", *RBT_VARIANTS])
+    parser.add_argument("--rbt-steps", type=int, default=2000)
+    parser.add_argument("--rrd-steps", type=int, default=10000)
+    parser.add_argument("--holdout", type=int, default=5, help="every k-th episode is held out")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True, help="results JSON")
+    args = parser.parse_args()
+
+    _, _, source = checkpoint.load(args.run)
+    episodes = complete_episodes(source)
+    held = [e for k, e in enumerate(episodes) if k % args.holdout == args.holdout - 1]
+    kept = [e for k, e in enumerate(episodes) if k % args.holdout != args.holdout - 1]
+    lengths = np.array([len(e) for e in episodes])
+    print(f"data: {len(episodes)} episodes, {lengths.sum()} steps (length {lengths.min()}.."
+          f"{lengths.max()}, median {int(np.median(lengths))}); held out {len(held)} episodes, "
+          f"{sum(len(e) for e in held)} steps", flush=True)
+    results = {"run": str(args.run), "git_sha": git_sha(), "machine": platform.node(),
+               "cpu": platform.processor() or platform.machine(), "jax": jax.__version__,
+               "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+               "episodes": len(episodes), "steps": int(lengths.sum()),
+               "held_out_steps": int(sum(len(e) for e in held)), "scores": {}}
+    config = TrainConfig()
+    for bags in args.bags:
+        train, test = bagged_copy(source, kept, bags), bagged_copy(source, held, bags)
+        test_idx = np.arange(test.oldest, test.settled)
+        for name in args.models:
+            start = time.perf_counter()
+            if name == "uniform":
+                predicted = uniform_share(test)
+            elif name == "linear":
+                predicted = features(test, test_idx) @ linear_anchor(train)
+            else:
+                steps = args.rrd_steps if name == "rrd" else args.rbt_steps
+                model = train_model(name, dataclasses.replace(config, bags=bags), train, steps,
+                                    args.seed)
+                predicted = model.predict(test, test.oldest, test.settled)
+            scores = {**score(np.asarray(predicted, np.float64), test),
+                      "seconds": round(time.perf_counter() - start, 1)}
+            results["scores"].setdefault(bags, {})[name] = scores
+            print(f"{bags:10s} {name:12s} r = {scores['recovery_pearson']:.3f}  bag-sum error "
+                  f"{scores['recovery_bag_error']:.3f}  ({scores['seconds']} s)", flush=True)
+            args.out.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
