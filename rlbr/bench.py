@@ -2,7 +2,8 @@
 
 It times the raw env step, the bagged env step, a burst of SAC updates and the whole loop per
 1000 env steps for one method, then prints absolute figures and the ratios that matter: the
-wrapper's overhead, and the loop's cost over its two unavoidable parts (env steps + SAC updates).
+wrapper's overhead, the loop's cost over its two unavoidable parts (env steps + SAC updates), and
+the loop's cost over a baseline method's loop (`uniform`), timed in the same run.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ class BenchConfig:
     env: str = "Hopper-v5"
     bags: str = "fixed:100"
     method: str = "uniform"
+    baseline: str | None = "uniform"
+    """Also time this method's whole loop, interleaved with `method`'s, and report the ratio
+    (None, or the method itself: no comparison)."""
     steps: int = 1000
     """Env steps per timed block (the loop is timed per this many steps)."""
     warmup: int = 2000
@@ -70,27 +74,39 @@ def time_env(bc: BenchConfig) -> dict[str, float]:
     return {"raw_env_s": t_raw, "wrapped_env_s": t_wrapped}
 
 
-def time_loop(bc: BenchConfig) -> dict[str, float]:
-    """A burst of SAC updates, the whole loop and one incremental checkpoint, on one trainer."""
+def _loop_block(bc: BenchConfig, method: str, directory: Path):
+    """A trainer of `method` past its random warm-up, and a function that runs `bc.steps` steps
+    of its loop, compiled once."""
     from rlbr.train.loop import Trainer
 
-    config = TrainConfig(env=bc.env, bags=bc.bags, method=bc.method, steps=10**9,
+    config = TrainConfig(env=bc.env, bags=bc.bags, method=method, steps=10**9,
                          start_steps=bc.warmup, no_progress=True, eval_every=10**9,
                          log_every=10**9, checkpoint_every=10**9)
+    directory.mkdir()
+    trainer = Trainer(config, directory)
+    trainer.obs, _ = trainer.env.reset(seed=0)
+    trainer.session_start = time.perf_counter()
+
+    def loop_block():
+        for _ in range(bc.steps):
+            trainer._env_step()
+            trainer._on_step_done(None)
+        jax.block_until_ready(trainer.agent)
+
+    for _ in range(bc.warmup // bc.steps + 1):  # the last block compiles the loop's shapes
+        loop_block()
+    return trainer, loop_block
+
+
+def time_loop(bc: BenchConfig) -> dict[str, float]:
+    """A burst of SAC updates, the whole loop and one incremental checkpoint, on one trainer;
+    the baseline's whole loop on another, interleaved with it."""
+    compare = bc.baseline is not None and bc.baseline != bc.method
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(config, Path(tmp))
-        trainer.obs, _ = trainer.env.reset(seed=0)
-        trainer.session_start = time.perf_counter()
-
-        def loop_block():
-            for _ in range(bc.steps):
-                trainer._env_step()
-                trainer._on_step_done(None)
-            jax.block_until_ready(trainer.agent)
-
-        for _ in range(bc.warmup // bc.steps):
-            loop_block()
-        n_updates = int(bc.steps * config.updates_per_step)
+        trainer, loop_block = _loop_block(bc, bc.method, Path(tmp) / "method")
+        if compare:
+            baseline_block = _loop_block(bc, bc.baseline, Path(tmp) / "baseline")[1]
+        n_updates = int(bc.steps * trainer.config.updates_per_step)
 
         def burst():
             _, metrics = trainer.method.update_agent(trainer.agent, trainer.mirror, trainer.buffer,
@@ -98,16 +114,20 @@ def time_loop(bc: BenchConfig) -> dict[str, float]:
             jax.block_until_ready(metrics)
 
         burst()  # compile
-        loop_block()  # compile the per-step act and the loop's burst shape
-        t_updates = t_loop = np.inf
+        t_updates = t_loop = t_baseline = np.inf
         for _ in range(bc.repeats):  # interleaved, as for the env
             t_updates = min(t_updates, _best(burst, 1))
             t_loop = min(t_loop, _best(loop_block, 1))
+            if compare:
+                t_baseline = min(t_baseline, _best(baseline_block, 1))
         trainer.save_checkpoint()  # the first write holds every full buffer block
         loop_block()
         t_ckpt = _best(trainer.save_checkpoint, 1)
-    return {"sac_updates_s": t_updates, "loop_s": t_loop, "checkpoint_s": t_ckpt,
-            "checkpoint_every": TrainConfig().checkpoint_every}
+    result = {"sac_updates_s": t_updates, "loop_s": t_loop, "checkpoint_s": t_ckpt,
+              "checkpoint_every": TrainConfig().checkpoint_every}
+    if compare:
+        result |= {"baseline_loop_s": t_baseline, "loop_over_baseline": t_loop / t_baseline}
+    return result
 
 
 def run_bench(bc: BenchConfig) -> dict[str, float]:
@@ -135,6 +155,9 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
         print(f"  SAC updates            {ms['sac_updates_s']:9.1f} ms / 1k updates "
               f"(batch {sac.batch_size}, {sac.hidden_dims})")
         print(f"  whole loop ({bc.method})  {ms['loop_s']:9.1f} ms / 1k steps")
+        if "loop_over_baseline" in result:
+            print(f"  whole loop ({bc.baseline})  {ms['baseline_loop_s']:9.1f} ms / 1k steps   "
+                  f"{bc.method} / {bc.baseline} {result['loop_over_baseline']:.3f}x")
         if "env" in bc.what:
             result["loop_over_env_plus_updates"] = result["loop_s"] / (
                 result["wrapped_env_s"] + result["sac_updates_s"])

@@ -16,6 +16,7 @@ import pytest
 from rlbr.agents.sac import SACConfig
 from rlbr.cli import main
 from rlbr.methods import METHODS, Method
+from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.train.config import TrainConfig
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, run_path
@@ -24,6 +25,8 @@ TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, upda
             eval_every=300, eval_episodes=2, log_every=100, checkpoint_every=250,
             buffer_size=10_000, no_progress=True)
 TINY_SAC = SACConfig(hidden_dims=(32, 32), batch_size=32)
+TINY_LIRPG = LIRPGConfig(hidden_dims=(32, 32), rollout_steps=100, num_minibatches=4)
+"""A rollout that fills within these tiny runs (the default 2048 steps would not)."""
 TINY_FLAGS = ["--env", "Pendulum-v1", "--bags", "fixed:20", "--steps", "1500",
               "--start-steps", "200", "--update-every", "50", "--eval-every", "300",
               "--eval-episodes", "2", "--log-every", "100", "--checkpoint-every", "250",
@@ -32,7 +35,8 @@ TINY_FLAGS = ["--env", "Pendulum-v1", "--bags", "fixed:20", "--steps", "1500",
 
 
 def tiny(out: Path, **overrides) -> TrainConfig:
-    return TrainConfig(**{**TINY, "out": str(out), "sac": TINY_SAC, **overrides})
+    return TrainConfig(**{**TINY, "out": str(out), "sac": TINY_SAC, "lirpg": TINY_LIRPG,
+                          **overrides})
 
 
 def run_dir(config: TrainConfig) -> Path:

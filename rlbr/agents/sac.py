@@ -117,22 +117,34 @@ class SAC(struct.PyTreeNode):
         return self.config.target_entropy
 
 
+def step_keys(agent: SAC) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The keys of one `update_step`: the agent's next key, the critic target's, the actor's."""
+    return tuple(jax.random.split(agent.key, 3))
+
+
+def soft_value(agent: SAC, next_obs: jax.Array, key: jax.Array) -> jax.Array:
+    """min_k Q̄_k(s', a') − α log π(a'|s') (the log-term only with backup_entropy), a' ~ π(s')
+    drawn with `key`: the bootstrap of the critic target (methods that add to the target, as
+    HC, compute it with the same key and get the same a')."""
+    mean, log_std = agent.actor.apply(agent.actor_params, next_obs)
+    action, log_prob = sample_tanh_normal(mean, log_std, key)
+    value = agent.critic.apply(agent.target_critic_params, next_obs, action).min(axis=0)
+    if agent.config.backup_entropy:
+        value = value - jnp.exp(agent.log_alpha) * log_prob
+    return value
+
+
 def update_step(agent: SAC, batch: dict[str, jax.Array]) -> tuple[SAC, dict[str, jax.Array]]:
     """One SAC step in JaxRL's order: critic, target, actor (on the new critic), temperature.
 
     `batch` holds obs (B, obs_dim), action (B, act_dim), reward (B,), next_obs, discount (B,).
     """
     cfg = agent.config
-    key, critic_key, actor_key = jax.random.split(agent.key, 3)
+    key, critic_key, actor_key = step_keys(agent)
     alpha = jnp.exp(agent.log_alpha)
 
     # 1. Critic target from the current actor and the target critic.
-    next_mean, next_log_std = agent.actor.apply(agent.actor_params, batch["next_obs"])
-    next_action, next_log_prob = sample_tanh_normal(next_mean, next_log_std, critic_key)
-    next_q = agent.critic.apply(agent.target_critic_params, batch["next_obs"], next_action)
-    next_q = next_q.min(axis=0)
-    if cfg.backup_entropy:
-        next_q = next_q - alpha * next_log_prob
+    next_q = soft_value(agent, batch["next_obs"], critic_key)
     target_q = batch["reward"] + cfg.gamma * batch["discount"] * next_q
 
     # 2. Critic regression: sum over the Q heads, mean over the batch.

@@ -9,19 +9,28 @@
 | rrd       | rrd.py    | r̂(s, a, s') of a randomized-return-decomposition MLP  |
 | rbt       | rbt.py    | r̂(s_t, a_t) of the Reward Bag Transformer            |
 | rbt-nobidir, rbt-nostate, rbt-none | rbt.py | the RBT ablations               |
+| hc        | hc.py     | R(B) at the bag end; critic H(interval so far) + C   |
+| rnd       | rnd.py    | R(B) at the bag end + a normalised RND bonus         |
+| lirpg     | lirpg.py  | not SAC: PPO on a learned r_in(s, a) (meta-gradient from R(B) at the bag end) |
+| shaping   | shaping.py | R(B) at the bag end + z(s, a)·R(B)/|B|, z learnt by MGL (our BiPaRS variant) |
 """
 
 from __future__ import annotations
 
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method
+from rlbr.methods.hc import HC
 from rlbr.methods.ircr import IRCR
+from rlbr.methods.lirpg import LIRPG
 from rlbr.methods.rbt import RBT, RBTNoBidir, RBTNone, RBTNoState
+from rlbr.methods.rnd import RND
 from rlbr.methods.rrd import RRD
+from rlbr.methods.shaping import Shaping
 from rlbr.methods.simple import BagEnd, Oracle, Uniform
 
 METHODS: dict[str, type[Method]] = {m.name: m for m in (
-    Oracle, BagEnd, Uniform, IRCR, RRD, RBT, RBTNoBidir, RBTNoState, RBTNone)}
+    Oracle, BagEnd, Uniform, IRCR, RRD, RBT, RBTNoBidir, RBTNoState, RBTNone, HC, RND,
+    Shaping, LIRPG)}
 
 
 def make_method(config, obs_dim: int, act_dim: int) -> Method:

@@ -21,6 +21,9 @@ class Method:
     name: ClassVar[str]
     metric_names: ClassVar[tuple[str, ...]] = sac.METRIC_NAMES
     """Columns of train.csv: the agent's metrics, then the reward model's."""
+    random_warmup: ClassVar[bool] = True
+    """Whether the loop acts uniformly at random for its first `start_steps` steps and updates
+    only after them (off-policy learners); an on-policy learner (LIRPG) acts on-policy from step 0."""
 
     def __init__(self, config, obs_dim: int, act_dim: int):
         self.config = config

@@ -10,9 +10,13 @@ import typing
 
 from rlbr.agents.sac import SACConfig
 from rlbr.errors import RlbrError
-from rlbr.methods import rbt
+from rlbr.methods import rbt, shaping
+from rlbr.methods.hc import HCConfig
+from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
+from rlbr.methods.rnd import RNDConfig
 from rlbr.methods.rrd import RRDConfig
+from rlbr.methods.shaping import ShapingConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,12 +57,19 @@ class TrainConfig:
     rrd: RRDConfig = RRDConfig()
     rbt: RBTConfig = RBTConfig()
     """Shared by rbt and its ablations (rbt-nobidir, rbt-nostate, rbt-none)."""
+    hc: HCConfig = HCConfig()
+    rnd: RNDConfig = RNDConfig()
+    shaping: ShapingConfig = ShapingConfig()
+    """Our BiPaRS-MGL variant (rlbr/methods/shaping.py)."""
+    lirpg: LIRPGConfig = LIRPGConfig()
+    """PPO with a learned intrinsic reward; run it with --start-steps 0 (rlbr/methods/lirpg.py)."""
 
 
 PROFILES = {
     "default": {},
     # methods.md §3.5 and §5: 1e4 random steps, bursts of 1000 updates every 1000 steps, 1e6 steps.
-    "paper": {"steps": 1_000_000, "start_steps": 10_000, "update_every": 1000, "rbt": rbt.PAPER},
+    "paper": {"steps": 1_000_000, "start_steps": 10_000, "update_every": 1000, "rbt": rbt.PAPER,
+              "shaping": shaping.PAPER},
 }
 
 

@@ -74,6 +74,7 @@ class Trainer:
         self.buffer = ReplayBuffer(min(c.buffer_size, c.steps), obs_dim, act_dim)
         self.mirror = DeviceMirror(self.buffer)
         self.method = make_method(c, obs_dim, act_dim)
+        self.start_steps = c.start_steps if self.method.random_warmup else 0
         self.method.attach(self.buffer)
         key = jax.random.PRNGKey(c.seed)
         self.key, agent_key = jax.random.split(key)
@@ -146,7 +147,7 @@ class Trainer:
     # --- acting and storing ----------------------------------------------------------------
     def _env_step(self) -> None:
         c = self.config
-        if self.step < c.start_steps:
+        if self.step < self.start_steps:
             action = self.explore_rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
         else:
             action, self.key = self.method.act(self.agent, self.obs, self.key)
@@ -181,7 +182,7 @@ class Trainer:
     # --- cadences --------------------------------------------------------------------------
     def _on_step_done(self, progress) -> None:
         c, step = self.config, self.step
-        if step % c.update_every == 0 and step >= c.start_steps:
+        if step % c.update_every == 0 and step >= self.start_steps:
             self._update()
         if step % c.eval_every == 0:
             self._evaluate(progress)

@@ -1,0 +1,387 @@
+"""HC, HC-decomposition (Han et al. 2022; methods.md §7.3): our HC port, Singleton H.
+
+SAC whose critic is Q = H + C. Intervals are the stretches between bag reward reveals: an interval
+ends at every bag end, and gap steps join the next interval (so overlap steps belong to the
+earlier one), §7.3 "Bag adaptation for our SAC". For step t of an interval that started at t_i:
+
+- H is the sum h_t = Σ_{j=t_i}^{t−1} b_φ(s_j, a_j) over the interval so far (zero at its start);
+  C(s⁺_t, a_t) is SAC's twin critic, where s⁺ is s with the position in the interval appended,
+  (t − t_i) / `norm`, the Π_s policy input; the actor reads s⁺ too;
+- TD target y = r_t + γ·discount·[H̄' + C̄(s⁺', a') − α log π(a'|s⁺')], a' ~ π(·|s⁺'), with
+  H̄' = 0 if t ends its interval, else h̄_t + b̄(s_t, a_t), from Polyak-averaged target nets;
+  r_t is the `sac` method's label, R(B) on the bag's last step, 0 elsewhere;
+- critic loss Σ_k (h_t + C_k(s⁺_t, a_t) − y)² + λ·mean over complete intervals I of
+  (Σ_{j∈I} b_φ(s_j, a_j) − R_I)², R_I the reward revealed at I's end;
+- the actor loss uses C only: mean(α log π(ã|s⁺) − min_k C_k(s⁺, ã)).
+
+The regulariser is over intervals, the sums H is made of: for every tiling spec (fixed, range,
+traj, dense) intervals are exactly the bags and it is §7.3's (Σ_{j∈B} b_φ − R(B))². With gaps or
+overlaps (arbitrary) a bag's sum is not one that H forms, so we tie H to what each interval
+reveals, as HC ties H to its signal intervals' rewards; that also runs on the intervals of the
+batch below, with no second sample of b_φ.
+
+C, the actor and α are updated by SAC's own `update_step`, on the reward r_t + γ·discount·H̄' − h_t,
+which makes SAC's target y − h_t and so its critic loss the TD part of HC's; b_φ takes its own
+step on the same loss (same batch, same a'), both from the same parameters, as one joint step.
+
+Batches. h_t needs b_φ on every earlier step of t's interval, and b_φ changes at every step, so
+nothing can be cached. Gathering each batch step's own history costs |interval| evaluations per
+step (about 50 per step on fixed:100, 25x the b_φ work below); instead each batch samples
+`interval_steps` worth of whole intervals (each through a uniformly drawn step, so ∝ its length), runs b_φ once over them with
+prefix sums for h, and draws SAC's batch_size TD steps from them, an interval uniformly and then
+a step uniformly within it: every step equally likely, as in SAC, but several per interval (fewer
+intervals per batch for long bags: fixed:100 with the defaults gives 5). The regulariser averages
+over the complete ones among these intervals (so intervals count ∝ their length). Intervals are
+exact at any length, with no history cap; whole-episode bags (`traj`) make one interval per
+episode, where the paper finds HC collapses.
+
+Positions. Online, the position is the steps since the last reveal in the episode, from the
+buffer the loop handed over last (`attach`); the same rule gives the stored per-step column, so
+the policy sees in training what it saw when acting. Evaluation runs on dense rewards, where
+every step is revealed, so `act_deterministic` uses position 0: it scores π(·|s, 0).
+
+Choices beyond §7.3, all ours ([I]): b_φ is 128-128, not the critic's 256-256 (for speed, see
+HCConfig.hidden_dims), and trains with the critic's Adam settings and τ; a partially evicted
+interval at the ring's oldest edge keeps its live steps, whose h misses the evicted prefix (at
+most one interval in the buffer), and is never complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from rlbr.agents import sac
+from rlbr.agents.networks import QNetwork
+from rlbr.bags import parse_bags
+from rlbr.buffer import DeviceMirror, ReplayBuffer, _scatter
+from rlbr.errors import RlbrError
+from rlbr.methods.simple import BagEnd
+
+METRICS = ("hc_h", "hc_reg")
+
+
+@dataclasses.dataclass(frozen=True)
+class HCConfig:
+    """Our HC port's hyper-parameters; both profiles use these defaults (the HC paper's are not
+    recoverable, methods.md §9). Sources: [I] ours, (3rd) the drmdp port."""
+
+    hidden_dims: tuple[int, ...] = (128, 128)
+    """b_φ MLP on concat(s, a), ReLU ([I]). §7.3 suggests the critic's 256-256; b_φ is a per-step
+    reward, a simpler function than a value, and it runs on `interval_steps` slots per batch: at
+    256-256 an HC update cost 1.65x a SAC update on Hopper here, at 128-128 1.25x."""
+    reg_coef: float = 1.0
+    """λ of the regulariser ([I] §7.3, swept over {0.1, 1, 5}; (3rd): 5 for the RNN H)."""
+    interval_steps: int = 512
+    """Steps of whole intervals per batch on which b_φ runs ([I]): max(1, this // longest
+    interval) intervals; SAC's batch_size TD steps are drawn from them. More intervals make the
+    TD steps less correlated and cost more (b_φ runs on 2x SAC's batch by default)."""
+    max_interval: int = 1000
+    """Longest interval of whole-episode bags (`traj`), which no spec bounds; also their
+    position normaliser ([I]; 1000 covers Gymnasium MuJoCo and DMC time limits)."""
+
+
+class Layout(NamedTuple):
+    """The static shapes of one batch."""
+
+    rows: int  # intervals per batch
+    length: int  # slots per interval: the longest interval
+    norm: float  # position normaliser
+
+
+def longest_interval(text: str) -> int | None:
+    """The longest interval a bag spec can make, None for whole-episode bags: a bag, plus the
+    gap before it where gaps are allowed (gap steps join the next interval)."""
+    spec = parse_bags(text)
+    return None if spec.hi is None else spec.hi + max(spec.gap_hi, 0)
+
+
+# --------------------------------------------------------------------- agent (pure JAX)
+
+
+class HCAgent(struct.PyTreeNode):
+    """SAC on the position-augmented observation (its critic is C) plus b_φ and its target."""
+
+    sac: sac.SAC
+    b_params: Any
+    target_b_params: Any
+    b_opt_state: optax.OptState
+    b: QNetwork = struct.field(pytree_node=False)
+    config: HCConfig = struct.field(pytree_node=False)
+
+    @classmethod
+    @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5))
+    def create(cls, key: jax.Array, obs_dim: int, act_dim: int, sac_config: sac.SACConfig,
+               config: HCConfig) -> HCAgent:
+        sac_key, b_key = jax.random.split(key)
+        agent = sac.SAC.create(sac_key, obs_dim + 1, act_dim, sac_config)
+        b = QNetwork(config.hidden_dims)
+        b_params = b.init(b_key, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))
+        return cls(sac=agent, b_params=b_params, target_b_params=b_params,
+                   b_opt_state=agent.critic_tx.init(b_params), b=b, config=config)
+
+
+def with_position(obs: jax.Array, position: jax.Array, norm: float) -> jax.Array:
+    """s⁺ = concat(s, position / norm)."""
+    return jnp.concatenate([obs, (position / norm)[..., None].astype(obs.dtype)], axis=-1)
+
+
+def sample_batch(key: jax.Array, data: dict, cols: dict, oldest: int | jax.Array,
+                 settled: int | jax.Array, capacity: int | jax.Array, layout: Layout,
+                 batch_size: int) -> dict[str, jax.Array]:
+    """Whole intervals, and SAC's TD steps drawn from them, inside jit.
+
+    The intervals are those of `layout.rows` uniformly drawn settled steps, laid out from their
+    start on `layout.length` slots: slot p of a row holds step start + p if it is live, settled
+    and in the interval (its stored position is p). A row is complete if its interval starts
+    live and its last valid slot ends it (a bag ends there, revealing `row_reward`). `row` and
+    `slot` locate the TD steps; `index` is their absolute index."""
+    anchor_key, row_key, slot_key = jax.random.split(key, 3)
+    anchors = oldest + jax.random.randint(anchor_key, (layout.rows,), 0, settled - oldest)
+    start = anchors - cols["position"][anchors % capacity]
+    offset = jnp.arange(layout.length)
+    index = start[:, None] + offset
+    grid = index % capacity
+    valid = (index >= oldest) & (index < settled) & (cols["position"][grid] == offset)
+    # Valid slots are contiguous; draw a row uniformly, then a slot uniformly among its valid ones.
+    first, count = jnp.argmax(valid, axis=1), valid.sum(1)
+    last = grid[jnp.arange(layout.rows), first + count - 1]
+    row = jax.random.randint(row_key, (batch_size,), 0, layout.rows)
+    slot = first[row] + jax.random.randint(slot_key, (batch_size,), 0, count[row])
+    at = grid[row, slot]
+    return {
+        "grid_obs": data["obs"][grid], "grid_action": data["action"][grid], "valid": valid,
+        "complete": (first == 0) & cols["end"][last], "row_reward": data["reward"][last],
+        "row": row, "slot": slot, "index": index[row, slot],
+        "obs": data["obs"][at], "action": data["action"][at], "reward": data["reward"][at],
+        "next_obs": data["next_obs"][at], "discount": data["discount"][at],
+        "end": cols["end"][at],
+    }
+
+
+def step_values(b: QNetwork, params, batch: dict) -> jax.Array:
+    """b(s_j, a_j) on the interval slots, 0 on invalid ones: (rows, length)."""
+    return jnp.where(batch["valid"], b.apply(params, batch["grid_obs"], batch["grid_action"]), 0.0)
+
+
+def history(values: jax.Array, batch: dict) -> jax.Array:
+    """h_t of the TD steps from `step_values`: the sum of b over the earlier slots of their
+    interval (exactly 0 at an interval start)."""
+    before = jnp.pad(jnp.cumsum(values, axis=1)[:, :-1], ((0, 0), (1, 0)))
+    return before[batch["row"], batch["slot"]]
+
+
+def next_history(b: QNetwork, params, batch: dict) -> jax.Array:
+    """H of the next context: 0 where the TD step ends its interval, else h_t + b(s_t, a_t)."""
+    through = jnp.cumsum(step_values(b, params, batch), axis=1)[batch["row"], batch["slot"]]
+    return jnp.where(batch["end"], 0.0, through)
+
+
+def interval_error(values: jax.Array, batch: dict) -> jax.Array:
+    """The regulariser from `step_values`: the mean over the complete intervals of the batch of
+    (Σ_{j∈I} b(s_j, a_j) − R_I)²; 0 if none is complete."""
+    error = jnp.square(values.sum(1) - batch["row_reward"])
+    return jnp.where(batch["complete"], error, 0.0).sum() / jnp.maximum(batch["complete"].sum(), 1)
+
+
+def update_step(agent: HCAgent, batch: dict, norm: float) -> tuple[HCAgent, dict[str, jax.Array]]:
+    """One HC step (see the module docstring): b_φ's step, then SAC's on C, the actor and α, both
+    from the parameters before the step."""
+    s, cfg = agent.sac, agent.sac.config
+    position = batch["slot"]
+    next_position = jnp.where(batch["end"], 0, position + 1)
+    obs = with_position(batch["obs"], position, norm)
+    next_obs = with_position(batch["next_obs"], next_position, norm)
+    next_h = next_history(agent.b, agent.target_b_params, batch)
+    _, critic_key, _ = sac.step_keys(s)  # the a' that sac.update_step draws for its target
+    target = batch["reward"] + cfg.gamma * batch["discount"] * (
+        next_h + sac.soft_value(s, next_obs, critic_key))
+    c = s.critic.apply(s.critic_params, obs, batch["action"])
+
+    def b_loss_fn(params):
+        values = step_values(agent.b, params, batch)
+        h, reg = history(values, batch), interval_error(values, batch)
+        return jnp.square(h + c - target).sum(axis=0).mean() + agent.config.reg_coef * reg, (h, reg)
+
+    (_, (h, reg)), grads = jax.value_and_grad(b_loss_fn, has_aux=True)(agent.b_params)
+    updates, b_opt_state = s.critic_tx.update(grads, agent.b_opt_state)
+    b_params = optax.apply_updates(agent.b_params, updates)
+    target_b_params = optax.incremental_update(b_params, agent.target_b_params, cfg.tau)
+
+    shifted = batch["reward"] + cfg.gamma * batch["discount"] * next_h - h
+    s, metrics = sac.update_step(s, {"obs": obs, "action": batch["action"],
+                                     "reward": jax.lax.stop_gradient(shifted),
+                                     "next_obs": next_obs, "discount": batch["discount"]})
+    agent = agent.replace(sac=s, b_params=b_params, target_b_params=target_b_params,
+                          b_opt_state=b_opt_state)
+    return agent, {**metrics, "hc_h": h.mean(), "hc_reg": reg}
+
+
+@functools.partial(jax.jit, static_argnames=("layout", "num_updates"))
+def update(agent: HCAgent, data: dict, cols: dict, oldest: int | jax.Array,
+           settled: int | jax.Array, capacity: int | jax.Array, layout: Layout,
+           num_updates: int) -> tuple[HCAgent, dict[str, jax.Array]]:
+    """`num_updates` HC steps in one lax.scan, each on its own `sample_batch`; returns the agent
+    and the mean of each metric over the burst. `data` is the replay mirror, `cols` the
+    IntervalMirror's arrays; the ring bounds are sac.update's."""
+
+    def body(agent: HCAgent, _):
+        key, batch_key = jax.random.split(agent.sac.key)
+        batch = sample_batch(batch_key, data, cols, oldest, settled, capacity, layout,
+                             agent.sac.config.batch_size)
+        agent = agent.replace(sac=agent.sac.replace(key=key))
+        return update_step(agent, batch, layout.norm)
+
+    agent, metrics = jax.lax.scan(body, agent, length=num_updates)
+    return agent, jax.tree.map(jnp.mean, metrics)
+
+
+# --------------------------------------------------------------------- numpy side: intervals
+
+
+def interval_columns(buffer: ReplayBuffer, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+    """For the live absolute steps [lo, hi): the steps since their interval's start, which is
+    the step after the last bag end before them in their episode (or the episode's start), and
+    whether a bag ends at them. Both are final once the step is stored."""
+    idx = np.arange(lo, hi)
+    ends = buffer.bags().end
+    k = np.searchsorted(ends, idx)  # bags ending before idx
+    padded = np.concatenate([[-1], ends, [-1]])
+    start = np.maximum(idx - buffer.step[buffer.rows(idx)], padded[k] + 1)
+    return (idx - start).astype(np.int32), padded[k + 1] == idx
+
+
+def next_position(buffer: ReplayBuffer) -> int:
+    """The position of the step about to be taken, after the last stored one: 0 after an
+    episode's end or a bag end, else one more than the last step's (interval_columns' rule)."""
+    t = buffer.total
+    if t == 0:
+        return 0
+    row = (t - 1) % buffer.capacity
+    if buffer.terminated[row] or buffer.truncated[row]:
+        return 0
+    start = t - 1 - int(buffer.step[row])
+    if buffer.num_bags:
+        start = max(start, int(buffer.bags(buffer.bags_total - 1, buffer.bags_total).end[0]) + 1)
+    return t - start
+
+
+class IntervalMirror:
+    """Device copies of HC's per-step columns, position and end, kept in step like DeviceMirror:
+    each sync uploads only the steps labelled since the last, padded as DeviceMirror pads."""
+
+    _rows = DeviceMirror._rows  # rows of absolute [lo, hi), padded to a power of two
+
+    def __init__(self, buffer: ReplayBuffer):
+        self.capacity = buffer.capacity
+        self.position = jnp.zeros(buffer.capacity, jnp.int32)
+        self.end = jnp.zeros(buffer.capacity, bool)
+        self._synced = 0  # absolute index up to which columns are uploaded
+
+    def sync(self, buffer: ReplayBuffer, position: np.ndarray, end: np.ndarray,
+             labelled: int) -> None:
+        lo = max(self._synced, buffer.oldest)
+        if labelled > lo:
+            row = self._rows(lo, labelled)
+            self.position, self.end = _scatter()((self.position, self.end), row,
+                                                 (position[row], end[row]))
+        self._synced = max(self._synced, labelled)
+
+    @property
+    def arrays(self) -> dict:
+        return {"position": self.position, "end": self.end}
+
+
+# --------------------------------------------------------------------- the Method
+
+
+class HC(BagEnd):
+    """Our HC port. Reads `config.hc` (an HCConfig), `config.sac` and `config.bags`; labels like
+    `sac` (R(B) on the bag's last step) and keeps the interval columns beside the buffer."""
+
+    name = "hc"
+    metric_names = sac.METRIC_NAMES + METRICS
+
+    def __init__(self, config, obs_dim: int, act_dim: int):
+        super().__init__(config, obs_dim, act_dim)
+        self.hc: HCConfig = config.hc
+        self.bound = longest_interval(config.bags)  # None: whole-episode bags
+        self.norm = float(self.bound or self.hc.max_interval)
+        self.longest = 1  # longest labelled interval (sets the layout of whole-episode bags)
+        self.position: np.ndarray | None = None  # per ring row, allocated with the first label
+        self.end: np.ndarray | None = None
+        self.labelled = 0  # absolute: columns are final before this
+        self.buffer: ReplayBuffer | None = None
+        self.mirror: IntervalMirror | None = None
+
+    def attach(self, buffer: ReplayBuffer) -> None:
+        """Keep the loop's buffer: acting reads the current position from it. A new one (after a
+        restore) gets a fresh mirror."""
+        if buffer is not self.buffer:
+            self.buffer, self.mirror = buffer, None
+
+    def label(self, buffer, bags, lo, hi):
+        super().label(buffer, bags, lo, hi)
+        if self.position is None:
+            self.position = np.zeros(buffer.capacity, np.int32)
+            self.end = np.zeros(buffer.capacity, bool)
+        if hi <= lo:
+            return
+        position, end = interval_columns(buffer, lo, hi)
+        longest = int(position.max()) + 1
+        if longest > (self.bound or self.hc.max_interval):
+            raise RlbrError(f"hc: an interval of {longest} steps is longer than the longest one "
+                            f"this run can lay out, {self.bound or self.hc.max_interval} "
+                            "(hc.max_interval for whole-episode bags); raise it")
+        self.longest = max(self.longest, longest)
+        rows = buffer.rows(np.arange(lo, hi))
+        self.position[rows], self.end[rows] = position, end
+        self.labelled = hi
+
+    def layout(self) -> Layout:
+        """Bounded specs use their bounds; whole-episode bags the longest interval so far,
+        rounded up to a power of two (each new length costs one compilation)."""
+        c = self.hc
+        length = self.bound or min(1 << (self.longest - 1).bit_length(), c.max_interval)
+        return Layout(max(1, c.interval_steps // length), length, self.norm)
+
+    # --- agent ---------------------------------------------------------------------------
+    def create_agent(self, key):
+        return HCAgent.create(key, self.obs_dim, self.act_dim, self.config.sac, self.hc)
+
+    def update_agent(self, agent, mirror, buffer, num_updates):
+        self.attach(buffer)
+        if self.mirror is None:
+            self.mirror = IntervalMirror(buffer)
+        self.mirror.sync(buffer, self.position, self.end, self.labelled)
+        return update(agent, mirror.arrays, self.mirror.arrays, mirror.oldest, mirror.settled,
+                      mirror.capacity, self.layout(), num_updates)
+
+    def act(self, agent, obs, key):
+        obs = np.append(obs, np.float32(next_position(self.buffer) / self.norm))
+        action, key = sac.act(agent.sac, obs, key)
+        return np.asarray(action), key
+
+    def act_deterministic(self, agent, obs):
+        obs = np.concatenate([obs, np.zeros((*obs.shape[:-1], 1), obs.dtype)], axis=-1)
+        return np.asarray(sac.act_deterministic(agent.sac, obs))
+
+    # --- checkpointing -------------------------------------------------------------------
+    def state_dict(self):
+        empty = np.zeros(0, np.int32)
+        return {"position": empty if self.position is None else self.position,
+                "end": empty.astype(bool) if self.end is None else self.end,
+                "labelled": self.labelled, "longest": self.longest}
+
+    def load_state_dict(self, state):
+        position, end = np.asarray(state["position"]), np.asarray(state["end"])
+        self.position, self.end = (position.copy(), end.copy()) if len(position) else (None, None)
+        self.labelled, self.longest = int(state["labelled"]), int(state["longest"])
+        self.mirror = None
