@@ -81,7 +81,7 @@ def learning_curves(table: Table, out_dir: Path, colors: dict[str, str]) -> list
     paths = []
     for env in dict.fromkeys(row[0] for row in table.rows):
         rows = [row for row in table.rows if row[0] == env]
-        fig, axes = _grid(len(rows))
+        fig, axes = _grid(len(rows), width=4.5 if len(rows) > 1 else 6.5)  # room for the title
         for ax, row in zip(axes, rows):
             for column in table.columns:
                 group = [r for r in table.records if r.row == row and r.label == column]
