@@ -17,7 +17,7 @@ import pytest
 
 from rlbr.cli import main
 from rlbr.errors import RlbrError
-from rlbr.experiments.sweep import PAPER_METHODS, load_sweep, run_status
+from rlbr.experiments.sweep import load_sweep, run_status
 from rlbr.methods import METHODS
 from rlbr.train.config import TrainConfig
 
@@ -118,7 +118,7 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
     for path in specs:
         sweep = load_sweep(path, tmp_path)
         assert len(sweep.runs) == expected[path.stem], path
-        assert set(sweep.missing) <= set(PAPER_METHODS) - set(METHODS)
+        assert {r.config.method for r in sweep.runs} <= set(METHODS)
         if path.stem != "cpu-example":
             assert {r.config.steps for r in sweep.runs} == {1_000_000}
             assert {r.config.profile for r in sweep.runs} == {"paper"}
@@ -159,22 +159,6 @@ def test_malformed_spec_is_refused_with_line_and_key(tmp_path, capsys, text, whe
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert line.startswith(f"rlbr: error: {path}:{where}") and problem in line, line
     assert not out.exists()  # refused before anything ran
-
-
-def test_unregistered_method_needs_allow_missing(tmp_path, capsys):
-    planned = [m for m in PAPER_METHODS if m not in METHODS]
-    if not planned:
-        pytest.skip("every planned method is registered")
-    path = write(tmp_path, BASE.replace("[uniform]", f"[uniform, {planned[0]}]"))
-    out = tmp_path / "out"
-    assert main(["sweep", str(path), "--out", str(out)]) == 2
-    line = capsys.readouterr().err.strip().splitlines()[-1]
-    assert f"{path}:3: methods: '{planned[0]}' is not implemented yet" in line
-    assert "--allow-missing" in line and not out.exists()
-    assert main(["sweep", str(path), "--out", str(out), "--dry-run"]) == 0
-    listing = capsys.readouterr().out
-    assert "missing  " in listing and f"Pendulum-v1/traj/{planned[0]}/seed0" in listing
-    assert "new      " in listing and not out.exists()
 
 
 # ------------------------------------------------------------------------------- running sweeps

@@ -22,9 +22,7 @@ from scratch), and leaves failed ones alone unless `--retry-failed` (they resume
 checkpoint: the loop is deterministic, so only a fix or a transient fault changes the outcome).
 A run directory that holds a different config refuses the whole sweep.
 
-Methods: a spec may name design.md's methods before they are registered (the paper specs do);
-such a sweep is refused with the line at fault unless `--allow-missing`, which runs the rest and
-lists them as missing. `--dry-run` lists every run with its status without refusing.
+`--dry-run` lists every run with its status and runs nothing.
 
 `--scale F` (or `--steps N`, i.e. F = N / steps) shrinks a spec for a CPU: steps, start_steps,
 checkpoint_every and log_every are multiplied by F; eval_every too, but never below steps / 20,
@@ -59,9 +57,6 @@ from rlbr.train.rundir import run_path, write_json
 
 REQUIRED = ("envs", "bags", "methods", "seeds", "steps")
 OPTIONAL = ("name", "profile", "overrides", "vary", "slurm")
-PAPER_METHODS = ("oracle", "sac", "uniform", "ircr", "rrd", "rbt", "rbt-nobidir", "rbt-nostate",
-                 "rbt-none", "hc", "lirpg", "shaping", "rnd")
-"""design.md's methods: a spec may name them before they are registered."""
 GRID_FIELDS = {"env": "envs", "bags": "bags", "method": "methods", "seed": "seeds",
                "steps": "steps", "profile": "profile"}
 OWN_FIELDS = ("out", "resume", "no_progress")
@@ -162,18 +157,6 @@ class Sweep:
     out: Path
     runs: list[Run]
     slurm: SlurmOptions
-    missing: dict[str, int]
-    """Methods the spec names that are not registered, with the line of each."""
-
-    def check_available(self) -> None:
-        """Refuse methods that are not registered (the caller decides whether that is fatal)."""
-        from rlbr.methods import METHODS
-
-        if self.missing:
-            method, line = next(iter(self.missing.items()))
-            raise RlbrError(f"{self.spec}:{line}: methods: {method!r} is not implemented yet "
-                            f"(registered: {', '.join(METHODS)}); pass --allow-missing to run the "
-                            "others and list its runs as missing")
 
 
 class _Doc:
@@ -255,9 +238,7 @@ class _Doc:
 def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | None = None,
                steps: int | None = None) -> Sweep:
     """Parse and check a sweep spec, and expand it into runs. Every refusal names the line and key.
-
-    Environments are built once each to check them; methods that design.md names but nobody has
-    registered yet are returned in `Sweep.missing` rather than refused (see `check_available`)."""
+    Environments are built once each to check them."""
     from rlbr.bags import parse_bags
     from rlbr.envs import make_env
     from rlbr.methods import METHODS
@@ -285,13 +266,10 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         except RlbrError as e:
             raise doc.error(node, "bags", str(e)) from None
     methods = doc.items(top["methods"][1], "methods", str)
-    missing = {}
     for method, node in methods:
-        if method not in METHODS and method not in PAPER_METHODS:
-            raise doc.error(node, "methods", f"unknown method {method!r} (registered: "
-                            f"{', '.join(METHODS)}; planned: {', '.join(PAPER_METHODS)})")
         if method not in METHODS:
-            missing[method] = node.start_mark.line + 1
+            raise doc.error(node, "methods", f"unknown method {method!r} (choose from "
+                            f"{', '.join(METHODS)})")
     seeds = doc.items(top["seeds"][1], "seeds", int)
     for seed, node in seeds:
         if seed < 0:
@@ -379,7 +357,7 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
             least = 0 if key == "gpus" else 1
             if isinstance(getattr(slurm, key), int) and getattr(slurm, key) < least:
                 raise doc.error(k, f"slurm.{key}", f"must be >= {least}, got {getattr(slurm, key)}")
-    return Sweep(name, doc.path, root, runs, slurm, missing)
+    return Sweep(name, doc.path, root, runs, slurm)
 
 
 def scaled(config: TrainConfig, factor: float) -> TrainConfig:
@@ -762,8 +740,6 @@ class SweepArgs:
     """Scale so that each run has this many steps."""
     retry_failed: bool = False
     """Rerun failed runs (from their last checkpoint)."""
-    allow_missing: bool = False
-    """Run the registered methods and list the runs of unregistered ones as missing."""
     partition: str | None = None
     """slurm: overrides the spec's slurm block, like the options below."""
     time: int | None = None
@@ -781,20 +757,13 @@ class SweepArgs:
 def cmd_sweep(argv: list[str]) -> int:
     args = tyro.cli(SweepArgs, args=argv, prog="rlbr sweep")
     sweep = load_sweep(args.spec, args.out, args.scale, args.steps)
-    statuses = {r.id: run_status(r) if r.config.method not in sweep.missing else "missing"
-                for r in sweep.runs}
+    statuses = {r.id: run_status(r) for r in sweep.runs}
     if args.dry_run:
         print(f"sweep {sweep.name} ({sweep.spec}): {len(sweep.runs)} runs under {sweep.out}")
         for run in sweep.runs:
             print(f"  {statuses[run.id]:<8} {run.id}  {run.name}")
         print(_counts(statuses.values()))
-        if sweep.missing:
-            names = ", ".join(f"{m} (line {line})" for m, line in sweep.missing.items())
-            print(f"note: {sweep.spec}: not registered yet, so listed as missing: {names}; "
-                  "a real sweep of this spec needs --allow-missing")
         return 0
-    if not args.allow_missing:
-        sweep.check_available()
     conflicts = [r for r in sweep.runs if statuses[r.id] == "conflict"]
     if conflicts:
         spec = _read_json(conflicts[0].dir / "spec.json") or {}
@@ -844,14 +813,13 @@ def _counts(statuses) -> str:
     counts: dict[str, int] = {}
     for status in statuses:
         counts[status] = counts.get(status, 0) + 1
-    order = ("done", "partial", "failed", "new", "missing", "conflict")
+    order = ("done", "partial", "failed", "new", "conflict")
     return ", ".join(f"{counts[s]} {s}" for s in order if s in counts)
 
 
 def _finish(sweep: Sweep, outcomes: list[Outcome], wall_s: float, interrupted: int | None) -> int:
     """Print where the sweep stands, with the last lines of every failure, and its timing."""
-    statuses = {r.id: run_status(r) if r.config.method not in sweep.missing else "missing"
-                for r in sweep.runs}
+    statuses = {r.id: run_status(r) for r in sweep.runs}
     print(f"sweep {sweep.name}: {_counts(statuses.values())}", file=sys.stderr)
     for run in sweep.runs:
         if statuses[run.id] == "failed":
@@ -876,7 +844,7 @@ def _finish(sweep: Sweep, outcomes: list[Outcome], wall_s: float, interrupted: i
     if interrupted is not None:
         print("  interrupted: rerun the same command to resume", file=sys.stderr)
         return 128 + interrupted
-    unfinished = [s for s in statuses.values() if s not in ("done", "missing")]
+    unfinished = [s for s in statuses.values() if s != "done"]
     return 1 if unfinished else 0
 
 
