@@ -17,6 +17,7 @@ from rlbr.agents.sac import SACConfig
 from rlbr.cli import main
 from rlbr.methods import METHODS, Method
 from rlbr.methods.lirpg import LIRPGConfig
+from rlbr.methods.rbt import RBTConfig
 from rlbr.train.config import TrainConfig
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, run_path
@@ -27,6 +28,9 @@ TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, upda
 TINY_SAC = SACConfig(hidden_dims=(32, 32), batch_size=32)
 TINY_LIRPG = LIRPGConfig(hidden_dims=(32, 32), rollout_steps=100, num_minibatches=4)
 """A rollout that fills within these tiny runs (the default 2048 steps would not)."""
+TINY_RBT = RBTConfig(layers=1, width=16, heads=1, mlp_ratio=2, batch_size=8, min_window=32,
+                     pretrain_steps=20, train_steps=5, train_every=100, relabel_batch=16)
+"""A transformer small enough that the loop, not the model, is what these tests exercise."""
 TINY_FLAGS = ["--env", "Pendulum-v1", "--bags", "fixed:20", "--steps", "1500",
               "--start-steps", "200", "--update-every", "50", "--eval-every", "300",
               "--eval-episodes", "2", "--log-every", "100", "--checkpoint-every", "250",
@@ -36,7 +40,7 @@ TINY_FLAGS = ["--env", "Pendulum-v1", "--bags", "fixed:20", "--steps", "1500",
 
 def tiny(out: Path, **overrides) -> TrainConfig:
     return TrainConfig(**{**TINY, "out": str(out), "sac": TINY_SAC, "lirpg": TINY_LIRPG,
-                          **overrides})
+                          "rbt": TINY_RBT, **overrides})
 
 
 def run_dir(config: TrainConfig) -> Path:
