@@ -31,20 +31,12 @@ from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import ReplayBuffer
 from rlbr.methods import METHODS
 from rlbr.methods import rrd as rrd_lib
-from rlbr.methods.diagnostics import recovery
+from rlbr.methods.diagnostics import complete_episodes, recovery
+from rlbr.methods.rbt import uniform_share
 from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig
 
 RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
-
-
-def complete_episodes(buffer: ReplayBuffer) -> list[np.ndarray]:
-    """Absolute indices of each complete, wholly live episode, oldest first."""
-    idx = np.arange(buffer.oldest, buffer.settled)
-    rows = buffer.rows(idx)
-    ends = idx[buffer.terminated[rows] | buffer.truncated[rows]]
-    starts = ends - buffer.step[buffer.rows(ends)]
-    return [np.arange(s, e + 1) for s, e in zip(starts, ends) if s >= buffer.oldest]
 
 
 def bagged_copy(source: ReplayBuffer, episodes: list[np.ndarray], bags: str) -> ReplayBuffer:
@@ -80,14 +72,6 @@ def linear_anchor(train: ReplayBuffer) -> np.ndarray:
     bag_phi = cs[table.end - train.oldest + 1] - cs[table.start - train.oldest]
     gram = bag_phi.T @ bag_phi + 1e-6 * np.eye(phi.shape[1])
     return np.linalg.solve(gram, bag_phi.T @ table.reward.astype(np.float64))
-
-
-def uniform_share(buffer: ReplayBuffer) -> np.ndarray:
-    out = np.zeros(buffer.size)
-    table = buffer.bags()
-    steps, segment = buffer.bag_steps(table.id)
-    np.add.at(out, steps - buffer.oldest, (table.reward / (table.end - table.start + 1))[segment])
-    return out
 
 
 def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int, seed: int):
@@ -134,7 +118,7 @@ def main() -> None:
     args = parser.parse_args()
 
     _, _, source = checkpoint.load(args.run)
-    episodes = complete_episodes(source)
+    episodes = [np.arange(s, e + 1) for s, e in zip(*complete_episodes(source))]
     held = [e for k, e in enumerate(episodes) if k % args.holdout == args.holdout - 1]
     kept = [e for k, e in enumerate(episodes) if k % args.holdout != args.holdout - 1]
     lengths = np.array([len(e) for e in episodes])
@@ -153,7 +137,7 @@ def main() -> None:
         for name in args.models:
             start = time.perf_counter()
             if name == "uniform":
-                predicted = uniform_share(test)
+                predicted = uniform_share(test, test_idx)
             elif name == "linear":
                 predicted = features(test, test_idx) @ linear_anchor(train)
             else:

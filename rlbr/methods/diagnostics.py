@@ -39,16 +39,21 @@ def recovery(predicted: np.ndarray, step_reward: np.ndarray, bags: BagTable,
             "recovery_bag_error": float(errors.mean()) if errors.size else math.nan}
 
 
-def latest_episode(buffer: ReplayBuffer) -> tuple[int, int] | None:
-    """Absolute [start, end] of the latest episode that is complete, settled and wholly live."""
+def complete_episodes(buffer: ReplayBuffer) -> tuple[np.ndarray, np.ndarray]:
+    """Absolute (starts, ends), inclusive, of the episodes that are complete, settled and wholly
+    live, oldest first."""
     idx = np.arange(buffer.oldest, buffer.settled)
     rows = buffer.rows(idx)
     ends = idx[buffer.terminated[rows] | buffer.truncated[rows]]
-    if not len(ends):
-        return None
-    end = int(ends[-1])
-    start = end - int(buffer.step[buffer.rows(end)])
-    return (start, end) if start >= buffer.oldest else None
+    starts = ends - buffer.step[buffer.rows(ends)]
+    live = starts >= buffer.oldest
+    return starts[live], ends[live]
+
+
+def latest_episode(buffer: ReplayBuffer) -> tuple[int, int] | None:
+    """Absolute [start, end] of the latest episode that is complete, settled and wholly live."""
+    starts, ends = complete_episodes(buffer)
+    return (int(starts[-1]), int(ends[-1])) if len(ends) else None
 
 
 def episode_redistribution(method, buffer: ReplayBuffer) -> dict[str, np.ndarray] | None:
