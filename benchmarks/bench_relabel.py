@@ -4,9 +4,10 @@ rolling refresh slice, per 1000 env steps, against the 1000 SAC updates of the s
 With the defaults (train_every 1000, refresh_every 20,000) each 1000 env steps cost one round of
 `train_steps` gradient steps, a relabel of the ~1000 new steps, and a refresh of
 size x 1000 / 20,000 steps: 50,000 at a full 1M buffer. Synthetic 1000-step episodes with bags
-of 100 (obs 17, act 6, as bench_buffer.py).
+of 100 (obs 17, act 6, as bench_buffer.py). Also times the full refresh (every live step
+relabelled at once) and, with `--profile paper`, one gradient step of the published model.
 
-    python benchmarks/bench_relabel.py [--capacity 1000000] [--repeats 3]
+    python benchmarks/bench_relabel.py [--capacity 1000000] [--repeats 3] [--profile paper]
 """
 
 import argparse
@@ -20,7 +21,7 @@ from bench_buffer import add_steps
 from rlbr.agents import sac
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.methods.rbt import RBT
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, apply_profile
 
 OBS, ACT = 17, 6
 
@@ -40,17 +41,19 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--capacity", type=int, default=1_000_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--profile", choices=("default", "paper"), default="default")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(args.capacity, OBS, ACT)
     for _ in range(args.capacity // 100_000):
         add_steps(buf, rng, 100_000)
-    config = dataclasses.replace(TrainConfig(), bags="fixed:100")
+    config = dataclasses.replace(apply_profile(TrainConfig(), args.profile), bags="fixed:100")
     c = config.rbt
     method = RBT(config, OBS, ACT)
     refresh = -(-buf.size * c.train_every // c.refresh_every)
     lo = buf.settled - c.train_every
 
+    step_s = best_of(lambda: method.fit(buf, rng, 1), args.repeats)
     round_s = best_of(lambda: method.fit(buf, rng, c.train_steps), args.repeats)
     fresh_s = best_of(lambda: method._relabel(buf, lo, buf.settled), args.repeats)
     refresh_s = best_of(lambda: method._relabel(buf, buf.oldest, buf.oldest + refresh), args.repeats)
@@ -58,15 +61,18 @@ def main() -> None:
     agent = sac.SAC.create(jax.random.PRNGKey(0), OBS, ACT, config.sac)
     sac_s = best_of(lambda: sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled,
                                        mirror.capacity, c.train_every)[0], args.repeats)
+    full_s = best_of(lambda: method._relabel(buf, buf.oldest, buf.settled), 1)
     total = round_s + fresh_s + refresh_s
-    print(f"RBT default ({c.layers}x{c.width}, window {method.window}) on a {buf.size:,}-step "
+    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}) on a {buf.size:,}-step "
           f"buffer, per {c.train_every} env steps (best of {args.repeats}):")
-    for label, s in [(f"training round ({c.train_steps} x {c.batch_size} windows)", round_s),
+    for label, s in [("one gradient step", step_s),
+                     (f"training round ({c.train_steps} x {c.batch_size} windows)", round_s),
                      (f"relabel new steps ({c.train_every})", fresh_s),
                      (f"refresh slice ({refresh:,} steps)", refresh_s),
                      ("RBT total", total),
                      (f"SAC updates ({c.train_every}, batch {config.sac.batch_size})", sac_s)]:
         print(f"  {label:42s} {1e3 * s:9.1f} ms")
+    print(f"  full relabel of the {buf.size:,}-step buffer (once) {full_s:9.2f} s")
     print(f"  RBT / SAC updates: {total / sac_s:.2f}x; the loop with RBT costs about "
           f"{1 + total / sac_s:.2f}x the SAC updates alone")
 
