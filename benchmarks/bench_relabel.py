@@ -1,9 +1,9 @@
 """RBT's amortised cost at 1M steps (issue 5): a training round, labelling the new steps and the
 rolling refresh slice, per 1000 env steps, against the 1000 SAC updates of the same 1000 steps.
 
-With the defaults (train_every 1000, refresh_every 20,000) each 1000 env steps cost one round of
-`train_steps` gradient steps, a relabel of the ~1000 new steps, and a refresh of
-size x 1000 / 20,000 steps: 50,000 at a full 1M buffer. Synthetic 1000-step episodes with bags
+With the defaults (train_every 1000, refresh_steps 10,000) each 1000 env steps cost one round of
+`train_steps` gradient steps, a relabel of the ~1000 new steps, and a refresh of 10,000 steps
+(the whole buffer with refresh_steps None, as the paper profile). Synthetic 1000-step episodes with bags
 of 100 (obs 17, act 6, as bench_buffer.py). Also times the full refresh (every live step
 relabelled at once) and, with `--profile paper`, one gradient step of the published model.
 
@@ -50,7 +50,7 @@ def main() -> None:
     config = dataclasses.replace(apply_profile(TrainConfig(), args.profile), bags="fixed:100")
     c = config.rbt
     method = RBT(config, OBS, ACT)
-    refresh = -(-buf.size * c.train_every // c.refresh_every)
+    refresh = buf.size if c.refresh_steps is None else c.refresh_steps
     lo = buf.settled - c.train_every
 
     step_s = best_of(lambda: method.fit(buf, rng, 1), args.repeats)

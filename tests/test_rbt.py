@@ -21,7 +21,7 @@ from rlbr.methods.rbt import RBT, RBTConfig, RBTNoBidir, RBTNone, RBTNoState
 OBS, ACT, W = 4, 2, 20
 TINY = RBTConfig(layers=1, width=32, heads=2, mlp_ratio=2, dropout=0.0, lr=1e-2, warmup_steps=50,
                  batch_size=16, min_window=W, pretrain_steps=200, train_steps=200, train_every=100,
-                 refresh_every=400, relabel_batch=8)
+                 refresh_steps=2000, relabel_batch=8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -236,8 +236,8 @@ def test_schedule_and_state_dict_round_trip(trained):
     assert method.learner.step == 600 + TINY.train_steps
     assert np.isfinite(metrics["recovery_pearson"])  # held out: the 100 new steps
     changed = np.flatnonzero(buf.reward != before)
-    n = -(-buf.size * TINY.train_every // TINY.refresh_every)
-    assert start == 2 * 8000 * TINY.train_every // TINY.refresh_every  # the slices of rounds 2, 3
+    n = TINY.refresh_steps
+    assert start == 2 * n  # the slices of rounds 2, 3
     assert method.refresh_cursor == start + n
     new = set(range(lo, buf.settled))
     assert new <= set(changed) <= set(range(start, start + n)) | new

@@ -22,8 +22,8 @@ than `max_episode_steps` raises RlbrError instead of silently never being a targ
 Schedule (`update`): nothing until a bag has settled; the first call pre-trains for
 `pretrain_steps` and relabels every live settled step. Then every `train_every` env steps:
 `train_steps` gradient steps, a relabel of the steps that settled since the previous round, and
-the next slice of a rolling refresh that relabels every live settled step once per
-`refresh_every` env steps. `label` gives new steps the uniform share R(B)/|B| until the model is
+the next `refresh_steps` of a rolling refresh that sweeps over every live settled step (so the
+refresh costs the same per round at any buffer size; a sweep takes size / refresh_steps rounds). `label` gives new steps the uniform share R(B)/|B| until the model is
 first trained and the model's r̂ afterwards, so SAC never sees unlabelled steps.
 """
 
@@ -80,8 +80,9 @@ class RBTConfig:
     """Length of a cosine decay to `end_lr` counted from step 0 (then constant); None keeps the
     peak after warm-up, as the model must keep up with new data."""
     end_lr: float = 1e-5
-    batch_size: int = 32
-    """Windows per gradient step ([P][C]: 64)."""
+    batch_size: int = 16
+    """Windows per gradient step ([P][C]: 64). A step's cost is linear in it (on this CPU, fixed:100
+    windows: 92 ms at 16, 195 ms at 32); 16 keeps the whole loop within 1.5x of `uniform`."""
     min_window: int = 100
     """Shortest window, in steps, and the unit W grows by for whole-episode bags ([C]: train 500,
     relabel 100)."""
@@ -92,17 +93,18 @@ class RBTConfig:
     train_every: int = 1000
     """Env steps between training rounds."""
     train_steps: int = 20
-    """Gradient steps per round (one jitted lax.scan). 20 x 32 windows per 1000 env steps is the
-    paper's data rate (10 x 64); on this CPU it costs about 0.35x the 1000 SAC updates."""
-    refresh_every: int = 20_000
-    """Env steps in which the rolling refresh relabels every live settled step once."""
+    """Gradient steps per round (one jitted lax.scan): twice the paper's count, on windows of a
+    quarter its batch."""
+    refresh_steps: int | None = 10_000
+    """Live settled steps the rolling refresh relabels per round (None: all of them, as [C]).
+    10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100."""
     relabel_batch: int = 64
     """Windows per forward pass when relabelling (64 ran 20% faster than 256 on this CPU)."""
 
 
 PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
-    min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_every=1000,
+    min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to
@@ -170,11 +172,12 @@ class RBTLearner(struct.PyTreeNode):
         return optax.adamw(self.schedule, weight_decay=self.config.weight_decay, mask=decay)
 
 
-def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
+def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array, xp=jnp) -> jax.Array:
     """Σ r̂ over window positions lo..hi (inclusive), (B, W) x (B, K) -> (B, K), from one
-    masked cumulative sum: cs[hi + 1] - cs[lo]."""
-    cs = jnp.pad(jnp.cumsum(jnp.where(mask, reward, 0.0), axis=1), ((0, 0), (1, 0)))
-    return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
+    masked cumulative sum: cs[hi + 1] - cs[lo]. xp=np outside jit (diagnostics on any number of
+    windows would otherwise compile each op for each new shape)."""
+    cs = xp.pad(xp.cumsum(xp.where(mask, reward, 0.0), axis=1), ((0, 0), (1, 0)))
+    return xp.take_along_axis(cs, hi + 1, axis=1) - xp.take_along_axis(cs, lo, axis=1)
 
 
 def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False):
@@ -271,7 +274,7 @@ def recovery(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length
     reward = predict_windows(learner, windows, batch)
     idx = windows.index[output]
     truth = buffer.step_reward[buffer.rows(idx)]
-    sums = np.asarray(bag_sums(reward, windows.mask, windows.bag_lo, windows.bag_hi))
+    sums = bag_sums(reward, windows.mask, windows.bag_lo, windows.bag_hi, np)
     errors = np.abs(sums - windows.bag_reward)[windows.bag_mask]
     return {"recovery_pearson": pearson(reward[output], truth),
             "recovery_pearson_uniform": pearson(uniform_share(buffer, idx), truth),
@@ -372,9 +375,9 @@ class RBT(Uniform):
         relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
 
     def _refresh(self, buffer: ReplayBuffer) -> None:
-        """Relabel the next slice of the live settled steps, sized so that a sweep over all of
-        them takes `refresh_every` env steps; the sweep restarts at the oldest step."""
-        n = -(-buffer.size * self.rbt.train_every // self.rbt.refresh_every)
+        """Relabel the next `refresh_steps` live settled steps (all of them when None); the sweep
+        restarts at the oldest step."""
+        n = buffer.size if self.rbt.refresh_steps is None else self.rbt.refresh_steps
         lo = max(self.refresh_cursor, buffer.oldest)
         if lo >= buffer.settled:
             lo = buffer.oldest
