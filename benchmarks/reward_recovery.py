@@ -22,19 +22,21 @@ import json
 import platform
 import subprocess
 import time
+import typing
 from pathlib import Path
 
 import jax
 import numpy as np
+import yaml
 
 from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import ReplayBuffer
 from rlbr.methods import METHODS
 from rlbr.methods import rrd as rrd_lib
 from rlbr.methods.diagnostics import complete_episodes, recovery
-from rlbr.methods.rbt import uniform_share
+from rlbr.methods.rbt import RBTConfig, uniform_share
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, coerce
 
 RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
 
@@ -114,6 +116,8 @@ def main() -> None:
     parser.add_argument("--rrd-steps", type=int, default=10000)
     parser.add_argument("--holdout", type=int, default=5, help="every k-th episode is held out")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rbt", nargs="*", default=[], metavar="FIELD=VALUE",
+                        help="RBTConfig fields to change from the defaults, e.g. lr=3e-4")
     parser.add_argument("--out", type=Path, required=True, help="results JSON")
     args = parser.parse_args()
 
@@ -131,6 +135,10 @@ def main() -> None:
                "episodes": len(episodes), "steps": int(lengths.sum()),
                "held_out_steps": int(sum(len(e) for e in held)), "scores": {}}
     config = TrainConfig()
+    changes = dict(item.split("=", 1) for item in args.rbt)
+    config = dataclasses.replace(config, rbt=dataclasses.replace(config.rbt, **{
+        k: coerce(yaml.safe_load(v), typing.get_type_hints(RBTConfig)[k])
+        for k, v in changes.items()}))
     for bags in args.bags:
         train, test = bagged_copy(source, kept, bags), bagged_copy(source, held, bags)
         test_idx = np.arange(test.oldest, test.settled)

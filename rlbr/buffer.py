@@ -603,7 +603,9 @@ def _read_npz(directory: Path, name: str, entry: dict) -> dict[str, np.ndarray]:
 
 
 @functools.cache
-def _scatter():
+def device_scatter():
+    """A jitted `columns[i][rows] = values[i]` on device arrays, donating the old columns: how
+    the mirror, and methods keeping their own device columns (hc, shaping), write changed rows."""
     import jax
 
     @functools.partial(jax.jit, donate_argnums=0)
@@ -650,11 +652,11 @@ class DeviceMirror:
             values = (buffer.obs[row], buffer.action[row], buffer.next_obs[row], buffer.reward[row],
                       1.0 - buffer.terminated[row].astype(np.float32))
             (self.obs, self.action, self.next_obs, self.reward,
-             self.discount) = _scatter()(columns, row, values)
+             self.discount) = device_scatter()(columns, row, values)
         dirty_lo, dirty_hi = buffer.take_dirty()
         if dirty_hi > dirty_lo:
             row = self._rows(dirty_lo, dirty_hi)
-            (self.reward,) = _scatter()((self.reward,), row, (buffer.reward[row],))
+            (self.reward,) = device_scatter()((self.reward,), row, (buffer.reward[row],))
         self._synced = hi
         self.oldest, self.settled = buffer.oldest, buffer.settled
 

@@ -136,14 +136,15 @@ def test_padding_is_inert():
 
 def test_bidirectional_layer_sees_the_future():
     """Perturb the last real step: with the bidirectional layer every earlier r̂ moves; with the
-    MLP head (rbt-nobidir) only causal context exists, so earlier r̂ stay exactly the same."""
+    MLP head (rbt-nobidir) only causal context exists, so earlier r̂ stay exactly the same.
+    (No self-bias: at its default the future's weight starts near e^-10, too small to see.)"""
     buf = fill(ReplayBuffer(1000, OBS, ACT), 4, 40)
     w = buf.sample_windows(np.random.default_rng(0), 8, W)
     assert w.mask.all()
     moved = dataclasses.replace(w, obs=w.obs.copy())
     moved.obs[:, -1] += 3.0
     for cls, sees_future in ((RBT, True), (RBTNoBidir, False)):
-        learner = make(cls).learner
+        learner = make(cls, config=dataclasses.replace(TINY, self_bias=0.0)).learner
         before, after = r_hat(learner, w), r_hat(learner, moved)
         assert (np.abs(after[:, :-1] - before[:, :-1]).min() > 1e-6) == sees_future
         assert (np.abs(after[:, :-1] - before[:, :-1]).max() == 0) != sees_future
@@ -169,12 +170,12 @@ def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(trained):
     r about 0.8 against 0.45; bag-sum error about 0.2 of the mean |R(B)|)."""
     method, buf, metrics = trained
     assert method.learner.step == 600
-    train = rbt.recovery(method.learner, buf, buf.oldest, buf.settled, method.window)
+    train = method.recovery(buf, buf.oldest, buf.settled)
     mean_bag = np.abs(buf.bags().reward).mean()
     assert train["recovery_bag_error"] < 0.2 * mean_bag, (train, mean_bag)
 
     held_out = fill(ReplayBuffer(1000, OBS, ACT), 40, 20, seed=1)
-    test = rbt.recovery(method.learner, held_out, 0, held_out.settled, method.window)
+    test = method.recovery(held_out, 0, held_out.settled)
     print(f"held-out Pearson r: rbt {test['recovery_pearson']:.3f}, "
           f"uniform {test['recovery_pearson_uniform']:.3f}; bag-sum error "
           f"{test['recovery_bag_error']:.3f} vs mean |R(B)| {mean_bag:.3f}")

@@ -16,7 +16,6 @@ from pathlib import Path
 import pytest
 
 from rlbr.cli import main
-from rlbr.errors import RlbrError
 from rlbr.experiments.sweep import load_sweep, run_status
 from rlbr.methods import METHODS
 from rlbr.train.config import TrainConfig

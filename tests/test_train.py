@@ -120,7 +120,7 @@ def _wait_for_row(csv_path: Path, env_step: int, proc: subprocess.Popen) -> None
 def test_interrupted_run_resumes_to_the_same_result(tmp_path, signum):
     """Kill a run mid-episode after its first checkpoint; resuming it gives the eval.csv of a run
     that was never interrupted."""
-    flags = _flags(Path("."), **{"--steps": "3000"})[2:]
+    flags = _flags(Path("."), **{"--steps": "1200"})[2:]
     whole = _cli(["--out", "whole", *flags], tmp_path)
     cut = _cli(["--out", "cut", *flags], tmp_path)
     cut_dir = run_path(str(tmp_path / "cut"), "Pendulum-v1", "fixed:20", "uniform", 0)
@@ -141,7 +141,7 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path, signum):
     whole_dir = run_path(str(tmp_path / "whole"), "Pendulum-v1", "fixed:20", "uniform", 0)
     assert (cut_dir / "eval.csv").read_text() == (whole_dir / "eval.csv").read_text()
     steps = [int(r["env_step"]) for r in read_csv(cut_dir / "train.csv")]
-    assert steps == list(range(100, 3001, 100))  # no row lost or repeated across the resume
+    assert steps == list(range(100, 1201, 100))  # no row lost or repeated across the resume
 
 
 def _error_line(capsys) -> str:

@@ -61,7 +61,7 @@ from flax import struct
 from rlbr.agents import sac
 from rlbr.agents.networks import QNetwork
 from rlbr.bags import parse_bags
-from rlbr.buffer import DeviceMirror, ReplayBuffer, _scatter
+from rlbr.buffer import DeviceMirror, ReplayBuffer, device_scatter
 from rlbr.errors import RlbrError
 from rlbr.methods.simple import BagEnd
 
@@ -290,7 +290,7 @@ class IntervalMirror:
         lo = max(self._synced, buffer.oldest)
         if labelled > lo:
             row = self._rows(lo, labelled)
-            self.position, self.end = _scatter()((self.position, self.end), row,
+            self.position, self.end = device_scatter()((self.position, self.end), row,
                                                  (position[row], end[row]))
         self._synced = max(self._synced, labelled)
 

@@ -43,7 +43,7 @@ from rlbr.agents import sac
 from rlbr.bags import parse_bags
 from rlbr.buffer import ReplayBuffer, Windows
 from rlbr.errors import RlbrError
-from rlbr.methods.diagnostics import pearson
+from rlbr.methods.diagnostics import pearson, recovery
 from rlbr.methods.simple import Uniform
 from rlbr.methods.transformer import RewardBagTransformer
 
@@ -67,6 +67,14 @@ class RBTConfig:
     dropout: float = 0.0
     """Embedding, attention and residual dropout ([P][C]: 0.1). Ours is 0: on Hopper data it
     gave the same held-out Pearson r and a lower bag-sum error after 800 steps, at less cost."""
+    reward_temperature: float | None = None
+    """q·k of the bidirectional layer is divided by this ([P]: sqrt(width); [C]: 1, unscaled);
+    None: sqrt(width)."""
+    self_bias: float = 10.0
+    """Initial value of a learned logit on each step's attention to itself in the bidirectional
+    layer (ours; [P][C]: none, i.e. 0). It breaks the layer's flat optimum (transformer.py): on
+    Hopper data with fixed:100 bags, held-out r after 1000 steps was 0.58, 0.61, 0.89, 0.95 at
+    0, 2, 5, 10 (the MLP head of rbt-nobidir: 0.95)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     lr: float = 1e-3
@@ -105,6 +113,7 @@ class RBTConfig:
 PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
+    self_bias=0.0,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to
@@ -137,6 +146,10 @@ class RBTLearner(struct.PyTreeNode):
     opt_state: optax.OptState
     key: jax.Array
     step: jax.Array
+    obs_shift: jax.Array
+    obs_scale: jax.Array
+    """Observations (and next-state targets) enter the model as (obs - shift) / scale: raw MuJoCo
+    velocities span orders of magnitude. Set from the data before the first gradient step."""
     model: RewardBagTransformer = struct.field(pytree_node=False)
     config: RBTConfig = struct.field(pytree_node=False)
 
@@ -149,13 +162,18 @@ class RBTLearner(struct.PyTreeNode):
             obs_dim=obs_dim, width=config.width, layers=config.layers, heads=config.heads,
             mlp_ratio=config.mlp_ratio, dropout=config.dropout,
             max_timestep=config.max_episode_steps, bidirectional=bidirectional,
-            state_head=state_head)
+            state_head=state_head, reward_temperature=config.reward_temperature,
+            self_bias=config.self_bias)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                             jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool))
         learner = cls(params=params, opt_state=None, key=key, step=jnp.zeros((), jnp.int32),
-                      model=model, config=config)
+                      obs_shift=jnp.zeros(obs_dim), obs_scale=jnp.ones(obs_dim), model=model,
+                      config=config)
         return learner.replace(opt_state=learner.tx.init(params))
+
+    def normalize(self, obs: jax.Array) -> jax.Array:
+        return (obs - self.obs_shift) / self.obs_scale
 
     # Rebuilt from the config, not stored: optax closures compare by identity (see sac.SAC).
     @property
@@ -172,25 +190,24 @@ class RBTLearner(struct.PyTreeNode):
         return optax.adamw(self.schedule, weight_decay=self.config.weight_decay, mask=decay)
 
 
-def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array, xp=jnp) -> jax.Array:
+def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
     """Σ r̂ over window positions lo..hi (inclusive), (B, W) x (B, K) -> (B, K), from one
-    masked cumulative sum: cs[hi + 1] - cs[lo]. xp=np outside jit (diagnostics on any number of
-    windows would otherwise compile each op for each new shape)."""
-    cs = xp.pad(xp.cumsum(xp.where(mask, reward, 0.0), axis=1), ((0, 0), (1, 0)))
-    return xp.take_along_axis(cs, hi + 1, axis=1) - xp.take_along_axis(cs, lo, axis=1)
+    masked cumulative sum: cs[hi + 1] - cs[lo]."""
+    cs = jnp.pad(jnp.cumsum(jnp.where(mask, reward, 0.0), axis=1), ((0, 0), (1, 0)))
+    return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
 
 
 def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False):
     """Mean over real bags of (Σ_B r̂ - R(B))², plus beta x the next-state MSE over real steps."""
     reward, next_obs = learner.model.apply(
-        params, batch["obs"], batch["action"], batch["timestep"], batch["mask"],
+        params, learner.normalize(batch["obs"]), batch["action"], batch["timestep"], batch["mask"],
         deterministic=deterministic, rngs={"dropout": key})
     errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
                         - batch["bag_reward"])
     bag_loss = jnp.where(batch["bag_mask"], errors, 0.0).sum() / jnp.maximum(batch["bag_mask"].sum(), 1)
     state_loss = jnp.zeros(())
     if next_obs is not None:
-        se = jnp.square(next_obs - batch["next_obs"]).mean(-1)
+        se = jnp.square(next_obs - learner.normalize(batch["next_obs"])).mean(-1)
         state_loss = jnp.where(batch["mask"], se, 0.0).sum() / jnp.maximum(batch["mask"].sum(), 1)
     loss = bag_loss + learner.config.beta * state_loss
     return loss, {"rbt_loss": loss, "rbt_bag_loss": bag_loss, "rbt_state_loss": state_loss}
@@ -217,7 +234,7 @@ def update(learner: RBTLearner, batches: dict) -> tuple[RBTLearner, dict]:
 @jax.jit
 def predict(learner: RBTLearner, obs, action, timestep, mask) -> jax.Array:
     """r̂ (B, W) of windows, dropout off."""
-    return learner.model.apply(learner.params, obs, action, timestep, mask)[0]
+    return learner.model.apply(learner.params, learner.normalize(obs), action, timestep, mask)[0]
 
 
 # --------------------------------------------------------------------- numpy side: windows in, rewards out
@@ -262,25 +279,6 @@ def uniform_share(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
     return total[idx - lo]
 
 
-def recovery(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
-             batch: int = 64) -> dict[str, float]:
-    """How well r̂ recovers the hidden step reward on the live settled steps in [lo, hi), from
-    the same tiled windows as relabelling: Pearson r of r̂ (and of the uniform share, for
-    reference) with buffer.step_reward, and the mean |Σ_B r̂ - R(B)| over the whole bags of
-    those windows. The step reward is read here only, never by training."""
-    windows, output = buffer.tile_windows(lo, hi, length)
-    if not output.any():
-        return dict.fromkeys(RECOVERY_METRICS, math.nan)
-    reward = predict_windows(learner, windows, batch)
-    idx = windows.index[output]
-    truth = buffer.step_reward[buffer.rows(idx)]
-    sums = bag_sums(reward, windows.mask, windows.bag_lo, windows.bag_hi, np)
-    errors = np.abs(sums - windows.bag_reward)[windows.bag_mask]
-    return {"recovery_pearson": pearson(reward[output], truth),
-            "recovery_pearson_uniform": pearson(uniform_share(buffer, idx), truth),
-            "recovery_bag_error": float(errors.mean()) if errors.size else math.nan}
-
-
 # --------------------------------------------------------------------- the Method
 
 
@@ -321,8 +319,7 @@ class RBT(Uniform):
             return self.metrics
         if not self._fit_window(buffer):
             return self.metrics
-        held_out = (recovery(self.learner, buffer, self.fresh_cursor, buffer.settled, self.window,
-                             c.relabel_batch) if self.trained
+        held_out = (self.recovery(buffer, self.fresh_cursor, buffer.settled) if self.trained
                     else dict.fromkeys(RECOVERY_METRICS, math.nan))
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
         metrics = self.fit(buffer, rng, c.train_steps if self.trained else c.pretrain_steps)
@@ -341,6 +338,16 @@ class RBT(Uniform):
         out = np.zeros(hi - lo, np.float32)
         out[windows.index[output] - lo] = reward[output]
         return out
+
+    def recovery(self, buffer: ReplayBuffer, lo: int, hi: int) -> dict[str, float]:
+        """diagnostics.recovery of r̂ on the live settled steps [lo, hi), with the uniform share's
+        Pearson r beside it for reference. The step reward is read here only, never in training."""
+        if hi <= lo:
+            return dict.fromkeys(RECOVERY_METRICS, math.nan)
+        idx = np.arange(lo, hi)
+        truth = buffer.step_reward[buffer.rows(idx)]
+        return {**recovery(self.predict(buffer, lo, hi), truth, buffer.bags(), lo),
+                "recovery_pearson_uniform": pearson(uniform_share(buffer, idx), truth)}
 
     def _fit_window(self, buffer: ReplayBuffer) -> bool:
         """Grow W to hold the longest settled bag (only whole-episode bags can need it); False
@@ -363,6 +370,10 @@ class RBT(Uniform):
         if not self._fit_window(buffer):
             raise RlbrError("rbt: no settled bag to train on")
         c, sums = self.rbt, {}
+        if int(self.learner.step) == 0:
+            obs = buffer.obs[buffer.rows(np.arange(buffer.oldest, buffer.settled))]
+            self.learner = self.learner.replace(obs_shift=jnp.asarray(obs.mean(0)),
+                                                obs_scale=jnp.asarray(np.maximum(obs.std(0), 1e-2)))
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
             windows = buffer.sample_windows(rng, n * c.batch_size, self.window)

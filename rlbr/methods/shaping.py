@@ -43,7 +43,7 @@ from flax import struct
 
 from rlbr.agents import sac
 from rlbr.agents.networks import MLP, QNetwork, sample_tanh_normal
-from rlbr.buffer import DeviceMirror, ReplayBuffer, _scatter
+from rlbr.buffer import DeviceMirror, ReplayBuffer, device_scatter
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method
 
@@ -303,7 +303,7 @@ class Shaping(Method):
             lo, hi = max(self.dirty[0], buffer.oldest), self.dirty[1]
             if hi > lo:
                 row = self._rows(lo, hi)
-                (self.device,) = _scatter()((self.device,), row, (self.rewards[row],))
+                (self.device,) = device_scatter()((self.device,), row, (self.rewards[row],))
         self.dirty = (0, 0)
         return self.device
 

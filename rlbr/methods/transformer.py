@@ -9,6 +9,14 @@ must be learned first: on a synthetic r = f(s_t, a_t) with per-step targets, 500
 1-layer model left that head at Pearson 0.36 where h_t reached 0.98. In the authors' layout the
 state head reads a token that has not seen s_t at all (methods.md §6.7).
 
+The bidirectional layer's output r̂_t = Σ_l α_tl v_l has a flat optimum whenever a window
+holds a single bag (the usual case: windows stay inside one episode, and `traj` or `fixed:100`
+bags fill them): with uniform attention Σ_B r̂ = Σ_l v_l, so the loss is met while every r̂_t in
+the bag equals the window's mean value, and nothing pushes attention off uniform. On Hopper data
+with fixed:100 bags that left held-out Pearson r at 0.58, below the uniform share's 0.72. A
+learned logit on each step's attention to itself (`self_bias`, ours) starts the layer near
+r̂_t = v_t and lets training decide how much context to mix in (r 0.95 at the same budget).
+
 Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention alone keeps it
 away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
 needs it anyway. Real outputs therefore never depend on what the padded positions hold.
@@ -62,6 +70,10 @@ class RewardBagTransformer(nn.Module):
     max_timestep: int = 1000
     bidirectional: bool = True
     state_head: bool = True
+    reward_temperature: float | None = None
+    """Divisor of q·k in the bidirectional layer; None: sqrt(width)."""
+    self_bias: float = 0.0
+    """Initial value of a learned logit added to q_t·k_t (each step's attention to itself)."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, deterministic: bool = True):
@@ -82,7 +94,10 @@ class RewardBagTransformer(nn.Module):
 
         if self.bidirectional:
             q, k, v = jnp.split(nn.Dense(2 * d + 1, name="reward_qkv")(h), [d, 2 * d], axis=-1)
-            logits = jnp.einsum("bqd,bkd->bqk", q, k) / math.sqrt(d)
+            temperature = math.sqrt(d) if self.reward_temperature is None else self.reward_temperature
+            logits = jnp.einsum("bqd,bkd->bqk", q, k) / temperature
+            bias = self.param("self_bias", nn.initializers.constant(self.self_bias), ())
+            logits = logits + bias * jnp.eye(length)
             logits = jnp.where(mask[:, None, :], logits, BIG_NEG)
             reward = jnp.einsum("bqk,bk->bq", jax.nn.softmax(logits, axis=-1), v[..., 0])
         else:

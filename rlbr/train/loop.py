@@ -146,7 +146,6 @@ class Trainer:
 
     # --- acting and storing ----------------------------------------------------------------
     def _env_step(self) -> None:
-        c = self.config
         if self.step < self.start_steps:
             action = self.explore_rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
         else:
