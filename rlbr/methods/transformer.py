@@ -11,11 +11,12 @@ state head reads a token that has not seen s_t at all (methods.md §6.7).
 
 The bidirectional layer's output r̂_t = Σ_l α_tl v_l has a flat optimum whenever a window
 holds a single bag (the usual case: windows stay inside one episode, and `traj` or `fixed:100`
-bags fill them): with uniform attention Σ_B r̂ = Σ_l v_l, so the loss is met while every r̂_t in
-the bag equals the window's mean value, and nothing pushes attention off uniform. On Hopper data
-with fixed:100 bags that left held-out Pearson r at 0.58, below the uniform share's 0.72. A
-learned logit on each step's attention to itself (`self_bias`, ours) starts the layer near
-r̂_t = v_t and lets training decide how much context to mix in (r 0.95 at the same budget).
+bags fill them): with uniform attention Σ_B r̂ = Σ_l v_l, so the loss is met while every r̂_t of
+the bag equals the window's mean value. On Hopper data with fixed:100 bags training left it
+slowly: held-out Pearson r 0.58 after 1000 steps, below the uniform share's 0.72. A learned
+logit on each step's attention to itself (`self_bias`, ours) starts the layer near r̂_t = v_t
+and lets training decide how much context to mix in (r 0.95 at the same budget). On i.i.d.
+synthetic bags of 20 that fill their windows, within-bag r was 0.91 with it and 0.80 without.
 
 Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention alone keeps it
 away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
