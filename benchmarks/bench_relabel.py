@@ -53,29 +53,31 @@ def main() -> None:
     refresh = buf.size if c.refresh_steps is None else c.refresh_steps
     lo = buf.settled - c.train_every
 
-    step_s = best_of(lambda: method.fit(buf, rng, 1), args.repeats)
-    round_s = best_of(lambda: method.fit(buf, rng, c.train_steps), args.repeats)
-    fresh_s = best_of(lambda: method._relabel(buf, lo, buf.settled), args.repeats)
-    refresh_s = best_of(lambda: method._relabel(buf, buf.oldest, buf.oldest + refresh), args.repeats)
+    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}) on a {buf.size:,}-step "
+          f"buffer, per {c.train_every} env steps (best of {args.repeats}):", flush=True)
+
+    def timed(label: str, fn, repeats: int = args.repeats) -> float:
+        """Times fn and prints the line at once, so that a run cut short still reports."""
+        s = best_of(fn, repeats)
+        print(f"  {label:46s} {1e3 * s:11.1f} ms", flush=True)
+        return s
+
+    timed("one gradient step", lambda: method.fit(buf, rng, 1))
+    total = timed(f"training round ({c.train_steps} x {c.batch_size} windows)",
+                  lambda: method.fit(buf, rng, c.train_steps))
+    total += timed(f"relabel new steps ({c.train_every})",
+                   lambda: method._relabel(buf, lo, buf.settled))
+    total += timed(f"refresh slice ({refresh:,} steps)",
+                   lambda: method._relabel(buf, buf.oldest, buf.oldest + refresh))
     mirror = DeviceMirror(buf)
     agent = sac.SAC.create(jax.random.PRNGKey(0), OBS, ACT, config.sac)
-    sac_s = best_of(lambda: sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled,
-                                       mirror.capacity, c.train_every)[0], args.repeats)
-    full_s = best_of(lambda: method._relabel(buf, buf.oldest, buf.settled), 1)
-    total = round_s + fresh_s + refresh_s
-    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}) on a {buf.size:,}-step "
-          f"buffer, per {c.train_every} env steps (best of {args.repeats}):")
-    for label, s in [("one gradient step", step_s),
-                     (f"training round ({c.train_steps} x {c.batch_size} windows)", round_s),
-                     (f"relabel new steps ({c.train_every})", fresh_s),
-                     (f"refresh slice ({refresh:,} steps)", refresh_s),
-                     ("RBT total", total),
-                     (f"SAC updates ({c.train_every}, batch {config.sac.batch_size})", sac_s)]:
-        print(f"  {label:42s} {1e3 * s:9.1f} ms")
-    print(f"  full relabel of the {buf.size:,}-step buffer (once) {full_s:9.2f} s")
-    print(f"  RBT / SAC updates: {total / sac_s:.2f}x; the loop with RBT costs about "
-          f"{1 + total / sac_s:.2f}x the SAC updates alone")
-
+    sac_s = timed(f"SAC updates ({c.train_every}, batch {config.sac.batch_size})",
+                  lambda: sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled,
+                                     mirror.capacity, c.train_every)[0])
+    timed(f"full relabel of the {buf.size:,}-step buffer (once)",
+          lambda: method._relabel(buf, buf.oldest, buf.settled), 1)
+    print(f"  RBT per {c.train_every} env steps {1e3 * total:.1f} ms = {total / sac_s:.2f}x the SAC "
+          f"updates; the loop with RBT costs about {1 + total / sac_s:.2f}x the SAC updates alone")
 
 if __name__ == "__main__":
     main()
