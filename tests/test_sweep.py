@@ -238,9 +238,11 @@ def slurm_cluster():
 
 def test_slurm_sweep_requeues_and_completes(tmp_path, slurm_cluster):
     """Two runs share one job; the job is preempted (SIGUSR2, submitit's signal) once the first
-    run has a checkpoint; it requeues, and both runs finish, the first resumed."""
+    run has a checkpoint; it requeues, and both runs finish, the first resumed. 1200 steps: the
+    signal travels scancel -> slurmd -> submitit -> the run, and on a quiet machine a 300-step run
+    finished before it arrived."""
     spec = write(tmp_path, "name: slurm-test\nenvs: [Pendulum-v1]\nbags: [fixed:20]\n"
-                 "methods: [uniform, sac]\nseeds: [0]\nsteps: 300\n" + TINY +
+                 "methods: [uniform, sac]\nseeds: [0]\nsteps: 1200\n" + TINY +
                  "slurm: {time: 10, cpus: 2, runs_per_job: 2}\n")
     out = tmp_path / "out"
     first = run_dir(out, "Pendulum-v1", "fixed:20", "uniform")
@@ -250,7 +252,7 @@ def test_slurm_sweep_requeues_and_completes(tmp_path, slurm_cluster):
     deadline = time.monotonic() + 120
     while not (first / "checkpoint" / "checkpoint.json").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
-        time.sleep(0.5)
+        time.sleep(0.1)
     subprocess.run(["scancel", "--signal=USR2", "--name=rlbr-slurm-test"], check=True)
     log = proc.communicate(timeout=240)[0]
     assert proc.returncode == 0, log
