@@ -79,5 +79,6 @@ def main() -> None:
     print(f"  RBT per {c.train_every} env steps {1e3 * total:.1f} ms = {total / sac_s:.2f}x the SAC "
           f"updates; the loop with RBT costs about {1 + total / sac_s:.2f}x the SAC updates alone")
 
+
 if __name__ == "__main__":
     main()

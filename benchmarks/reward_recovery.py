@@ -22,7 +22,6 @@ import json
 import platform
 import subprocess
 import time
-import typing
 from pathlib import Path
 
 import jax
@@ -34,9 +33,10 @@ from rlbr.buffer import ReplayBuffer
 from rlbr.methods import METHODS
 from rlbr.methods import rrd as rrd_lib
 from rlbr.methods.diagnostics import complete_episodes, recovery
-from rlbr.methods.rbt import RBTConfig, uniform_share
+from rlbr.methods.rbt import uniform_share
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig, coerce
+from rlbr.experiments.sweep import with_field
+from rlbr.train.config import TrainConfig
 
 RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
 
@@ -135,10 +135,9 @@ def main() -> None:
                "episodes": len(episodes), "steps": int(lengths.sum()),
                "held_out_steps": int(sum(len(e) for e in held)), "scores": {}}
     config = TrainConfig()
-    changes = dict(item.split("=", 1) for item in args.rbt)
-    config = dataclasses.replace(config, rbt=dataclasses.replace(config.rbt, **{
-        k: coerce(yaml.safe_load(v), typing.get_type_hints(RBTConfig)[k])
-        for k, v in changes.items()}))
+    for item in args.rbt:
+        name, value = item.split("=", 1)
+        config = with_field(config, f"rbt.{name}", yaml.safe_load(value))
     for bags in args.bags:
         train, test = bagged_copy(source, kept, bags), bagged_copy(source, held, bags)
         test_idx = np.arange(test.oldest, test.settled)
