@@ -5,9 +5,12 @@ With the defaults (train_every 1000, refresh_steps 10,000) each 1000 env steps c
 `train_steps` gradient steps, a relabel of the ~1000 new steps, and a refresh of 10,000 steps
 (the whole buffer with refresh_steps None, as the paper profile). Synthetic 1000-step episodes with bags
 of 100 (obs 17, act 6, as bench_buffer.py). Also times the full refresh (every live step
-relabelled at once) and, with `--profile paper`, one gradient step of the published model.
+relabelled at once). With `--profile paper` it times what the issue asks of the published model,
+one gradient step and the full relabel (a round is `train_steps` such steps); `--micro-batches 8`
+slices each step's windows (rbt.micro_batches), without which that step asks for 18.5 GB.
 
     python benchmarks/bench_relabel.py [--capacity 1000000] [--repeats 3] [--profile paper]
+        [--micro-batches 8]
 """
 
 import argparse
@@ -42,19 +45,23 @@ def main() -> None:
     parser.add_argument("--capacity", type=int, default=1_000_000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", choices=("default", "paper"), default="default")
+    parser.add_argument("--micro-batches", type=int, default=1, help="rbt.micro_batches")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(args.capacity, OBS, ACT)
     for _ in range(args.capacity // 100_000):
         add_steps(buf, rng, 100_000)
-    config = dataclasses.replace(apply_profile(TrainConfig(), args.profile), bags="fixed:100")
+    config = apply_profile(TrainConfig(), args.profile)
+    config = dataclasses.replace(config, bags="fixed:100",
+                                 rbt=dataclasses.replace(config.rbt, micro_batches=args.micro_batches))
     c = config.rbt
     method = RBT(config, OBS, ACT)
     refresh = buf.size if c.refresh_steps is None else c.refresh_steps
     lo = buf.settled - c.train_every
 
-    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}) on a {buf.size:,}-step "
-          f"buffer, per {c.train_every} env steps (best of {args.repeats}):", flush=True)
+    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}, {c.micro_batches} micro-batches) on a "
+          f"{buf.size:,}-step buffer, per {c.train_every} env steps (best of {args.repeats}):",
+          flush=True)
 
     def timed(label: str, fn, repeats: int = args.repeats) -> float:
         """Times fn and prints the line at once, so that a run cut short still reports."""
@@ -62,7 +69,14 @@ def main() -> None:
         print(f"  {label:46s} {1e3 * s:11.1f} ms", flush=True)
         return s
 
-    timed("one gradient step", lambda: method.fit(buf, rng, 1))
+    def full_relabel() -> float:
+        return timed(f"full relabel of the {buf.size:,}-step buffer (once)",
+                     lambda: method._relabel(buf, buf.oldest, buf.settled), 1)
+
+    timed(f"one gradient step ({c.batch_size} windows)", lambda: method.fit(buf, rng, 1))
+    if args.profile == "paper":
+        full_relabel()
+        return
     total = timed(f"training round ({c.train_steps} x {c.batch_size} windows)",
                   lambda: method.fit(buf, rng, c.train_steps))
     total += timed(f"relabel new steps ({c.train_every})",
@@ -74,8 +88,7 @@ def main() -> None:
     sac_s = timed(f"SAC updates ({c.train_every}, batch {config.sac.batch_size})",
                   lambda: sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled,
                                      mirror.capacity, c.train_every)[0])
-    timed(f"full relabel of the {buf.size:,}-step buffer (once)",
-          lambda: method._relabel(buf, buf.oldest, buf.settled), 1)
+    full_relabel()
     print(f"  RBT per {c.train_every} env steps {1e3 * total:.1f} ms = {total / sac_s:.2f}x the SAC "
           f"updates; the loop with RBT costs about {1 + total / sac_s:.2f}x the SAC updates alone")
 

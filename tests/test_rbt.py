@@ -134,6 +134,27 @@ def test_padding_is_inert():
                                eval_loss(learner, rbt.as_batch(w))[0], rtol=1e-5)
 
 
+def test_micro_batches_add_up_to_the_whole_batch_gradient():
+    """Slicing a step's windows into micro-batches (the paper profile on a small host) gives the
+    whole batch's loss and gradient, bags and real steps counted over the whole batch; windows
+    of 13-step episodes make the slices' counts differ."""
+    buf = fill(ReplayBuffer(1000, OBS, ACT), 10, 13)
+    batch = rbt.as_batch(buf.sample_windows(np.random.default_rng(0), 8, W))
+    per_slice = [batch[k].reshape(4, -1).sum(1) for k in ("mask", "bag_mask")]
+    assert all(len(set(n)) > 1 for n in per_slice), "slices with equal counts prove less"
+    whole, sliced = (make(config=dataclasses.replace(TINY, micro_batches=n)).learner for n in (1, 4))
+    g_whole, aux_whole = jax.jit(rbt.gradients)(whole, batch, whole.key)
+    g_sliced, aux_sliced = jax.jit(rbt.gradients)(sliced, batch, whole.key)
+    for k in ("rbt_loss", "rbt_bag_loss", "rbt_state_loss"):
+        np.testing.assert_allclose(aux_sliced[k], aux_whole[k], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_sliced)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    noisy = make(config=dataclasses.replace(TINY, dropout=0.1, micro_batches=4)).learner
+    assert np.isfinite(jax.jit(rbt.gradients)(noisy, batch, noisy.key)[1]["rbt_loss"])
+    with pytest.raises(RlbrError, match="micro_batches"):
+        make(config=dataclasses.replace(TINY, micro_batches=3))
+
+
 def test_bidirectional_layer_sees_the_future():
     """Perturb the last real step: with the bidirectional layer every earlier r̂ moves; with the
     MLP head (rbt-nobidir) only causal context exists, so earlier r̂ stay exactly the same.

@@ -108,6 +108,11 @@ class RBTConfig:
     10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100."""
     relabel_batch: int = 64
     """Windows per forward pass when relabelling (64 ran 20% faster than 256 on this CPU)."""
+    micro_batches: int = 1
+    """Each gradient step's windows go through the model in this many sequential slices whose
+    gradients add up to the whole batch's (ours): activation memory falls n-fold. On this CPU the
+    paper profile's step (64 windows of 1000 tokens) asks for 18.5 GB at 1 and 2.3 GB at 8;
+    jax.checkpoint of the blocks saved nothing there."""
 
 
 PAPER = RBTConfig(
@@ -197,25 +202,54 @@ def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -
     return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
 
 
-def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False):
-    """Mean over real bags of (Σ_B r̂ - R(B))², plus beta x the next-state MSE over real steps."""
+def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False,
+            counts: tuple[jax.Array, jax.Array] | None = None):
+    """Mean over real bags of (Σ_B r̂ - R(B))², plus beta x the next-state MSE over real steps.
+    `counts` (real bags, real steps) are the means' denominators when `batch` is one slice of a
+    larger batch; by default the batch's own."""
     reward, next_obs = learner.model.apply(
         params, learner.normalize(batch["obs"]), batch["action"], batch["timestep"], batch["mask"],
         deterministic=deterministic, rngs={"dropout": key})
+    bags, steps = real_counts(batch) if counts is None else counts
     errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
                         - batch["bag_reward"])
-    bag_loss = jnp.where(batch["bag_mask"], errors, 0.0).sum() / jnp.maximum(batch["bag_mask"].sum(), 1)
+    bag_loss = jnp.where(batch["bag_mask"], errors, 0.0).sum() / bags
     state_loss = jnp.zeros(())
     if next_obs is not None:
         se = jnp.square(next_obs - learner.normalize(batch["next_obs"])).mean(-1)
-        state_loss = jnp.where(batch["mask"], se, 0.0).sum() / jnp.maximum(batch["mask"].sum(), 1)
+        state_loss = jnp.where(batch["mask"], se, 0.0).sum() / steps
     loss = bag_loss + learner.config.beta * state_loss
     return loss, {"rbt_loss": loss, "rbt_bag_loss": bag_loss, "rbt_state_loss": state_loss}
 
 
+def real_counts(batch: dict) -> tuple[jax.Array, jax.Array]:
+    return jnp.maximum(batch["bag_mask"].sum(), 1), jnp.maximum(batch["mask"].sum(), 1)
+
+
+def gradients(learner: RBTLearner, batch: dict, key: jax.Array) -> tuple[Any, dict]:
+    """The batch loss's gradient, accumulated over `micro_batches` slices in a lax.scan (each
+    slice's terms already divided by the whole batch's counts, so the slices simply add up)."""
+    grad_fn = jax.grad(loss_fn, has_aux=True)
+    n = learner.config.micro_batches
+    if n == 1:
+        return grad_fn(learner.params, learner, batch, key)
+    counts = real_counts(batch)
+    slices = jax.tree.map(lambda x: x.reshape(n, x.shape[0] // n, *x.shape[1:]), batch)
+
+    def slice_grad(inputs):
+        return grad_fn(learner.params, learner, *inputs, False, counts)
+
+    def add_slice(total, inputs):
+        return jax.tree.map(jnp.add, total, slice_grad(inputs)), None
+
+    inputs = (slices, jax.random.split(key, n))
+    first = jax.eval_shape(slice_grad, jax.tree.map(lambda x: x[0], inputs))
+    return jax.lax.scan(add_slice, jax.tree.map(jnp.zeros_like, first), inputs)[0]
+
+
 def update_step(learner: RBTLearner, batch: dict) -> tuple[RBTLearner, dict]:
     key, dropout_key = jax.random.split(learner.key)
-    grads, metrics = jax.grad(loss_fn, has_aux=True)(learner.params, learner, batch, dropout_key)
+    grads, metrics = gradients(learner, batch, dropout_key)
     updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
     metrics["rbt_lr"] = learner.schedule(learner.step)
     learner = learner.replace(params=optax.apply_updates(learner.params, updates),
@@ -297,6 +331,9 @@ class RBT(Uniform):
     def __init__(self, config, obs_dim: int, act_dim: int):
         super().__init__(config, obs_dim, act_dim)
         self.rbt: RBTConfig = config.rbt
+        if self.rbt.micro_batches < 1 or self.rbt.batch_size % self.rbt.micro_batches:
+            raise RlbrError(f"rbt: micro_batches ({self.rbt.micro_batches}) must divide "
+                            f"batch_size ({self.rbt.batch_size})")
         key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
         self.learner = RBTLearner.create(key, obs_dim, act_dim, self.rbt, self.bidirectional,
                                          self.state_head)
