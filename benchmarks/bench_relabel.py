@@ -59,9 +59,9 @@ def main() -> None:
     refresh = buf.size if c.refresh_steps is None else c.refresh_steps
     lo = buf.settled - c.train_every
 
-    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}, {c.micro_batches} micro-batches) on a "
-          f"{buf.size:,}-step buffer, per {c.train_every} env steps (best of {args.repeats}):",
-          flush=True)
+    print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}, "
+          f"{c.micro_batches} micro-batches) on a {buf.size:,}-step buffer, per {c.train_every} "
+          f"env steps (best of {args.repeats}):", flush=True)
 
     def timed(label: str, fn, repeats: int = args.repeats) -> float:
         """Times fn and prints the line at once, so that a run cut short still reports."""
