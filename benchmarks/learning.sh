@@ -7,7 +7,9 @@
 # their checkpoints and skips finished ones. Two workers, each pinned to one core and niced so the
 # machine stays usable, take the next unclaimed run when they are free.
 # Usage: OUT=/path/to/runs [JOBS="Pendulum-v1 rbt
-# Hopper-v5 rbt"] [CORES="0 1"] bash benchmarks/learning.sh   (one worker per core of CORES)
+# Hopper-v5 rbt"] [CORES="0 1"] [EXTRA="--hc.history gru"] bash benchmarks/learning.sh
+# (one worker per core of CORES; EXTRA is added to every run's flags: give such runs their own OUT,
+# since the run directories are named by env, bags, method and seed only)
 set -u
 OUT=${OUT:-runs/learning}
 JOBS=${JOBS:-$(for m in oracle sac uniform ircr rrd rbt hc lirpg shaping rnd; do
@@ -33,7 +35,7 @@ worker() {  # worker CORE: runs every job no other worker has claimed (mkdir is 
     mkdir "$OUT/claims/$name" 2>/dev/null || continue
     log="$OUT/logs/$name.log"
     echo "$(date -u +%FT%TZ) core $1: rlbr train $args"
-    nice -n 10 taskset -c "$1" rlbr train $args --out "$OUT" --resume --no-progress >> "$log" 2>&1 \
+    nice -n 10 taskset -c "$1" rlbr train $args ${EXTRA:-} --out "$OUT" --resume --no-progress >> "$log" 2>&1 \
       || echo "$(date -u +%FT%TZ) core $1: FAILED ($log): $args"
   done
 }

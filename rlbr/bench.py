@@ -37,6 +37,28 @@ class BenchConfig:
     """Timed blocks; the best (least disturbed) is reported."""
     what: tuple[str, ...] = ("env", "loop")
     """env: raw vs bagged env steps; loop: SAC update bursts, the whole loop and a checkpoint."""
+    overrides: tuple[str, ...] = ()
+    """TrainConfig fields of both timed loops as FIELD=VALUE, VALUE in YAML as in a sweep's
+    overrides, e.g. hc.history=gru rbt.width=128."""
+
+
+def train_config(bc: BenchConfig, method: str) -> TrainConfig:
+    """The timed run's config: a long run of `method`, with no eval, log or checkpoint inside
+    the blocks, and `bc.overrides` applied."""
+    import yaml
+
+    from rlbr.errors import RlbrError
+    from rlbr.experiments.sweep import with_field
+
+    config = TrainConfig(env=bc.env, bags=bc.bags, method=method, steps=10**9,
+                         start_steps=bc.warmup, no_progress=True, eval_every=10**9,
+                         log_every=10**9, checkpoint_every=10**9)
+    for item in bc.overrides:
+        field, sep, value = item.partition("=")
+        if not sep:
+            raise RlbrError(f"rlbr bench: --overrides takes FIELD=VALUE, got {item!r}")
+        config = with_field(config, field, yaml.safe_load(value))
+    return config
 
 
 def _best(fn, repeats: int) -> float:
@@ -79,11 +101,8 @@ def _loop_block(bc: BenchConfig, method: str, directory: Path):
     of its loop, compiled once."""
     from rlbr.train.loop import Trainer
 
-    config = TrainConfig(env=bc.env, bags=bc.bags, method=method, steps=10**9,
-                         start_steps=bc.warmup, no_progress=True, eval_every=10**9,
-                         log_every=10**9, checkpoint_every=10**9)
     directory.mkdir()
-    trainer = Trainer(config, directory)
+    trainer = Trainer(train_config(bc, method), directory)
     trainer.obs, _ = trainer.env.reset(seed=0)
     trainer.session_start = time.perf_counter()
 
@@ -136,6 +155,7 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
         from rlbr.errors import RlbrError
 
         raise RlbrError(f"rlbr bench: unknown --what {sorted(unknown)} (choose from env, loop)")
+    train_config(bc, bc.method)  # refuses bad overrides before anything is timed
     result = {}
     if "env" in bc.what:
         result |= time_env(bc)
@@ -143,8 +163,9 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
         result |= time_loop(bc)
     per_k = 1000 / bc.steps
     ms = {k: 1e3 * v * per_k for k, v in result.items() if k.endswith("_s") and k != "checkpoint_s"}
-    print(f"rlbr bench: {bc.env} bags={bc.bags} method={bc.method} device={jax.devices()[0]} "
-          f"(best of {bc.repeats} interleaved blocks of {bc.steps} steps)")
+    settings = "".join(f" {item}" for item in bc.overrides)
+    print(f"rlbr bench: {bc.env} bags={bc.bags} method={bc.method}{settings} "
+          f"device={jax.devices()[0]} (best of {bc.repeats} interleaved blocks of {bc.steps} steps)")
     if "env" in bc.what:
         result["wrapped_over_raw_speed"] = result["raw_env_s"] / result["wrapped_env_s"]
         print(f"  raw env step           {ms['raw_env_s']:9.1f} ms / 1k steps")

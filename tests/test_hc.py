@@ -1,5 +1,6 @@
-"""HC: interval positions (online and stored agree), H is zero at an interval start and sums b
-over the steps before, the actor ignores H, and training through the loop resumes exactly."""
+"""HC: interval positions (online and stored agree), H (singleton and GRU) is zero at an interval
+start and reads exactly the interval's earlier steps, the actor ignores H, and training through
+the loop resumes exactly."""
 
 import dataclasses
 
@@ -17,11 +18,12 @@ from resume_check import assert_resumes_exactly
 
 OBS, ACT = 3, 2
 TINY_HC = HCConfig(hidden_dims=(32, 32), interval_steps=64)
+TINY_GRU = dataclasses.replace(TINY_HC, history="gru", gru_width=8)
 TINY_SAC = SACConfig(hidden_dims=(32, 32), batch_size=32)
 
 
-def make(bags: str) -> HC:
-    return HC(TrainConfig(bags=bags, sac=TINY_SAC, hc=TINY_HC), OBS, ACT)
+def make(bags: str, config: HCConfig = TINY_HC) -> HC:
+    return HC(TrainConfig(bags=bags, sac=TINY_SAC, hc=config), OBS, ACT)
 
 
 def fill(method: HC, spec: str, episodes: int, length: int, seed: int = 0) -> ReplayBuffer:
@@ -65,10 +67,10 @@ def test_positions_follow_reveals_online_and_stored():
     np.testing.assert_array_equal(buf.reward[sorted(bags)], sorted(bags))  # R(B) at the bag end
 
 
-@pytest.fixture(scope="module")
-def sampled():
+@pytest.fixture(scope="module", params=[TINY_HC, TINY_GRU], ids=["singleton", "gru"])
+def sampled(request):
     """A filled range-bag buffer, a fresh agent and one batch, shared (one compilation)."""
-    method = make("range:3-12")
+    method = make("range:3-12", request.param)
     buf = fill(method, "range:3-12", episodes=6, length=40)
     agent = method.create_agent(jax.random.PRNGKey(1))
     mirror, columns = DeviceMirror(buf), hc.IntervalMirror(buf)
@@ -79,10 +81,12 @@ def sampled():
     return method, buf, agent, batch
 
 
-def test_history_is_zero_at_an_interval_start_and_sums_b_before(sampled):
+def test_history_is_zero_at_an_interval_start_and_reads_the_steps_before(sampled):
+    """h_t from the batched pass over whole intervals equals H run directly on the steps of t's
+    interval before t (for the singleton also Σ b over them), and is exactly 0 at a start."""
     method, buf, agent, batch = sampled
-    values = jax.jit(hc.step_values, static_argnums=0)(agent.b, agent.b_params, batch)
-    h = np.asarray(hc.history(values, batch))
+    through = jax.jit(hc.through_slots, static_argnums=0)(agent.h, agent.h_params, batch)
+    h = np.asarray(hc.history(through, batch))
     index = np.asarray(batch["index"])
     assert (index < buf.settled).all()
     position = method.position[buf.rows(index)]
@@ -90,10 +94,24 @@ def test_history_is_zero_at_an_interval_start_and_sums_b_before(sampled):
     at_start = position == 0
     assert at_start.any() and (~at_start).any()
     assert (h[at_start] == 0).all()
-    b_all = np.asarray(agent.b.apply(agent.b_params, buf.obs, buf.action))
-    direct = [b_all[i - p : i].sum() for i, p in zip(index, position)]
-    np.testing.assert_allclose(h, direct, rtol=1e-5, atol=1e-5)
+    run = jax.jit(agent.h.apply)
+    direct = [float(run(agent.h_params, buf.obs[None, i - p : i], buf.action[None, i - p : i],
+                        np.ones((1, p), bool))[0, -1]) for i, p in zip(index, position) if p]
+    np.testing.assert_allclose(h[~at_start], direct, rtol=1e-5, atol=1e-5)
     assert np.abs(h[~at_start]).min() > 0
+    # The regulariser's H(I) is the last slot of a complete row: H stays put after the interval.
+    complete = np.flatnonzero(batch["complete"])
+    assert len(complete)
+    last = np.asarray(through)[complete, -1]
+    whole = [float(run(agent.h_params, batch["grid_obs"][r][batch["valid"][r]][None],
+                       batch["grid_action"][r][batch["valid"][r]][None],
+                       np.ones((1, int(batch["valid"][r].sum())), bool))[0, -1]) for r in complete]
+    np.testing.assert_allclose(last, whole, rtol=1e-5, atol=1e-5)
+    if method.hc.history == "singleton":
+        b_all = np.asarray(agent.h.apply(agent.h_params, buf.obs, buf.action,
+                                         method=lambda net, s, a: net.b(s, a)))
+        sums = [b_all[i - p : i].sum() for i, p in zip(index, position)]
+        np.testing.assert_allclose(h, sums, rtol=1e-5, atol=1e-5)
 
 
 def test_actor_ignores_h(sampled):
@@ -102,7 +120,7 @@ def test_actor_ignores_h(sampled):
     method, _, agent, batch = sampled
     frozen = dataclasses.replace(TINY_SAC, critic_lr=0.0)
     agent = agent.replace(sac=agent.sac.replace(config=frozen))
-    other = agent.replace(b_params=jax.tree.map(lambda x: 3 * x + 0.1, agent.b_params))
+    other = agent.replace(h_params=jax.tree.map(lambda x: 3 * x + 0.1, agent.h_params))
     step = jax.jit(hc.update_step, static_argnums=2)
     a, ma = step(agent, batch, method.norm)
     b, mb = step(other, batch, method.norm)
@@ -116,6 +134,7 @@ def test_actor_ignores_h(sampled):
                               jax.tree.leaves(agent.sac.actor_params)[0])
 
 
-@pytest.mark.parametrize("bags", ["arbitrary:10-30:-5..5", "traj"])
-def test_trains_and_resumes_exactly(tmp_path, monkeypatch, bags):
-    assert_resumes_exactly(tmp_path, monkeypatch, method="hc", bags=bags, hc=TINY_HC)
+@pytest.mark.parametrize("bags,config", [("arbitrary:10-30:-5..5", TINY_HC), ("traj", TINY_HC),
+                                         ("fixed:20", TINY_GRU)], ids=["arbitrary", "traj", "gru"])
+def test_trains_and_resumes_exactly(tmp_path, monkeypatch, bags, config):
+    assert_resumes_exactly(tmp_path, monkeypatch, method="hc", bags=bags, hc=config)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from rlbr.agents.sac import SACConfig
+from rlbr.bench import BenchConfig, train_config
 from rlbr.cli import main
 from rlbr.methods import METHODS, Method
 from rlbr.methods.lirpg import LIRPGConfig
@@ -167,6 +168,15 @@ def test_unknown_method_and_negative_steps_are_refused(tmp_path, capsys):
     assert main(["train", *_flags(tmp_path), "--env", "NoSuchEnv-v0"]) == 2
     assert "unknown environment" in _error_line(capsys)
     assert not any(tmp_path.iterdir())  # nothing was created for refused input
+
+
+def test_bench_overrides_set_the_timed_runs_and_bad_ones_are_refused(capsys):
+    config = train_config(BenchConfig(overrides=("hc.history=gru", "sac.batch_size=64")), "hc")
+    assert (config.method, config.hc.history, config.sac.batch_size) == ("hc", "gru", 64)
+    for bad, message in [("hc.history=lstm", "lstm"), ("hc.nope=1", "unknown field 'nope'"),
+                         ("hc.history", "FIELD=VALUE")]:
+        assert main(["bench", "--method", "hc", "--overrides", bad]) == 2
+        assert message in _error_line(capsys)
 
 
 def test_existing_run_directory_needs_resume(tmp_path, capsys):

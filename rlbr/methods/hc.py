@@ -1,39 +1,44 @@
-"""HC, HC-decomposition (Han et al. 2022; methods.md §7.3): our HC port, Singleton H.
+"""HC, HC-decomposition (Han et al. 2022; methods.md §7.3): our HC port, Singleton or GRU H.
 
 SAC whose critic is Q = H + C. Intervals are the stretches between bag reward reveals: an interval
 ends at every bag end, and gap steps join the next interval (so overlap steps belong to the
 earlier one), §7.3 "Bag adaptation for our SAC". For step t of an interval that started at t_i:
 
-- H is the sum h_t = Σ_{j=t_i}^{t−1} b_φ(s_j, a_j) over the interval so far (zero at its start);
+- H is the sum h_t = Σ_{j=t_i}^{t−1} b_φ(s_j, a_j) over the interval so far (zero at its start),
+  or with `history="gru"` a GRU read over (s_j, a_j), j = t_i..t−1, and a linear head on its
+  last state (HC's RNN form; zero at the start too, where there is nothing to read);
   C(s⁺_t, a_t) is SAC's twin critic, where s⁺ is s with the position in the interval appended,
   (t − t_i) / `norm`, the Π_s policy input; the actor reads s⁺ too;
-- TD target y = r_t + γ·discount·[H̄' + C̄(s⁺', a') − α log π(a'|s⁺')], a' ~ π(·|s⁺'), with
-  H̄' = 0 if t ends its interval, else h̄_t + b̄(s_t, a_t), from Polyak-averaged target nets;
+- TD target y = r_t + γ·discount·[H̄' + C̄(s⁺', a') − α log π(a'|s⁺')], a' ~ π(·|s⁺'),
+  with H̄' = 0 if t ends its interval, else H̄ of the interval through t (h̄_t + b̄(s_t, a_t)
+  for the singleton), from Polyak-averaged target nets;
   r_t is the `sac` method's label, R(B) on the bag's last step, 0 elsewhere;
 - critic loss Σ_k (h_t + C_k(s⁺_t, a_t) − y)² + λ·mean over complete intervals I of
-  (Σ_{j∈I} b_φ(s_j, a_j) − R_I)², R_I the reward revealed at I's end;
+  (H(I) − R_I)², H(I) = Σ_{j∈I} b_φ(s_j, a_j) (or the GRU's read of all of I), R_I the reward
+  revealed at I's end;
 - the actor loss uses C only: mean(α log π(ã|s⁺) − min_k C_k(s⁺, ã)).
 
 The regulariser is over intervals, the sums H is made of: for every tiling spec (fixed, range,
-traj, dense) intervals are exactly the bags and it is §7.3's (Σ_{j∈B} b_φ − R(B))². With gaps or
-overlaps (arbitrary) a bag's sum is not one that H forms, so we tie H to what each interval
+traj, dense) intervals are exactly the bags and it is §7.3's (Σ_{j∈B} b_φ − R(B))². With gaps
+or overlaps (arbitrary) a bag's sum is not one that H forms, so we tie H to what each interval
 reveals, as HC ties H to its signal intervals' rewards; that also runs on the intervals of the
-batch below, with no second sample of b_φ.
+batch below, with no second pass of H.
 
-C, the actor and α are updated by SAC's own `update_step`, on the reward r_t + γ·discount·H̄' − h_t,
-which makes SAC's target y − h_t and so its critic loss the TD part of HC's; b_φ takes its own
-step on the same loss (same batch, same a'), both from the same parameters, as one joint step.
+C, the actor and α are updated by SAC's own `update_step`, on the reward
+r_t + γ·discount·H̄' − h_t, which makes SAC's target y − h_t and so its critic loss the TD part of
+HC's; H takes its own step on the same loss (same batch, same a'), both from the same parameters,
+as one joint step.
 
-Batches. h_t needs b_φ on every earlier step of t's interval, and b_φ changes at every step, so
-nothing can be cached. Gathering each batch step's own history costs |interval| evaluations per
+Batches. h_t needs H's network on every earlier step of t's interval, and it changes at every step,
+so nothing can be cached. Gathering each batch step's own history costs |interval| evaluations per
 step (about 50 per step on fixed:100, 25x the b_φ work below); instead each batch samples
-`interval_steps` worth of whole intervals (each through a uniformly drawn step, so ∝ its length), runs b_φ once over them with
-prefix sums for h, and draws SAC's batch_size TD steps from them, an interval uniformly and then
-a step uniformly within it: every step equally likely, as in SAC, but several per interval (fewer
-intervals per batch for long bags: fixed:100 with the defaults gives 5). The regulariser averages
-over the complete ones among these intervals (so intervals count ∝ their length). Intervals are
-exact at any length, with no history cap; whole-episode bags (`traj`) make one interval per
-episode, where the paper finds HC collapses.
+`interval_steps` worth of whole intervals (each through a uniformly drawn step, so ∝ its length),
+runs H once along each of them (b_φ and prefix sums, or one GRU pass), and draws SAC's batch_size
+TD steps from them, an interval uniformly and then a step uniformly within it: every step equally
+likely, as in SAC, but several per interval (fewer intervals per batch for long bags: fixed:100
+with the defaults gives 5). The regulariser averages over the complete ones among these intervals
+(so intervals count ∝ their length). Intervals are exact at any length, with no history cap;
+whole-episode bags (`traj`) make one interval per episode, where the paper finds HC collapses.
 
 Positions. Online, the position is the steps since the last reveal in the episode, from the
 buffer the loop handed over last (`attach`); the same rule gives the stored per-step column, so
@@ -41,17 +46,18 @@ the policy sees in training what it saw when acting. Evaluation runs on dense re
 every step is revealed, so `act_deterministic` uses position 0: it scores π(·|s, 0).
 
 Choices beyond §7.3, all ours ([I]): b_φ is 128-128, not the critic's 256-256 (for speed, see
-HCConfig.hidden_dims), and trains with the critic's Adam settings and τ; a partially evicted
-interval at the ring's oldest edge keeps its live steps, whose h misses the evicted prefix (at
-most one interval in the buffer), and is never complete.
+HCConfig.hidden_dims), the GRU 64 wide, and both train with the critic's Adam settings and τ; a
+partially evicted interval at the ring's oldest edge keeps its live steps, whose h misses the
+evicted prefix (at most one interval in the buffer), and is never complete.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, Sequence
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,16 +79,23 @@ class HCConfig:
     """Our HC port's hyper-parameters; both profiles use these defaults (the HC paper's are not
     recoverable, methods.md §9). Sources: [I] ours, (3rd) the drmdp port."""
 
+    history: Literal["singleton", "gru"] = "singleton"
+    """H's form: a sum of per-step b_φ ("singleton", the default: cheap and exact at any
+    interval length) or a GRU over the interval so far ("gru", HC's RNN form; (3rd) has both).
+    The GRU's passes step through an interval's slots in sequence: on Hopper with fixed:100 its
+    loop cost 1.93x `uniform`'s here, the singleton's 1.42x (benchmarks/results/speed)."""
     hidden_dims: tuple[int, ...] = (128, 128)
     """b_φ MLP on concat(s, a), ReLU ([I]). §7.3 suggests the critic's 256-256; b_φ is a per-step
     reward, a simpler function than a value, and it runs on `interval_steps` slots per batch: at
     256-256 an HC update cost 1.65x a SAC update on Hopper here, at 128-128 1.25x."""
+    gru_width: int = 64
+    """GRU state width of `history="gru"` ([I])."""
     reg_coef: float = 1.0
     """λ of the regulariser ([I] §7.3, swept over {0.1, 1, 5}; (3rd): 5 for the RNN H)."""
     interval_steps: int = 512
-    """Steps of whole intervals per batch on which b_φ runs ([I]): max(1, this // longest
+    """Steps of whole intervals per batch on which H runs ([I]): max(1, this // longest
     interval) intervals; SAC's batch_size TD steps are drawn from them. More intervals make the
-    TD steps less correlated and cost more (b_φ runs on 2x SAC's batch by default)."""
+    TD steps less correlated and cost more (H runs on 2x SAC's batch by default)."""
     max_interval: int = 1000
     """Longest interval of whole-episode bags (`traj`), which no spec bounds; also their
     position normaliser ([I]; 1000 covers Gymnasium MuJoCo and DMC time limits)."""
@@ -103,29 +116,80 @@ def longest_interval(text: str) -> int | None:
     return None if spec.hi is None else spec.hi + max(spec.gap_hi, 0)
 
 
+# --------------------------------------------------------------------- H networks
+
+
+class SingletonH(nn.Module):
+    """H through each slot p of a row of interval slots: Σ_{j≤p} b_φ(s_j, a_j) over its valid
+    slots. (rows, L, ·) inputs and a (rows, L) `valid` mask in, (rows, L) out."""
+
+    hidden_dims: Sequence[int]
+
+    def setup(self):
+        self.b = QNetwork(self.hidden_dims)
+
+    def __call__(self, obs, action, valid):
+        return jnp.cumsum(jnp.where(valid, self.b(obs, action), 0.0), axis=1)
+
+
+class MaskedGRU(nn.Module):
+    """One GRU step that leaves the state unchanged on an invalid slot."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self, state, inputs):
+        x, valid = inputs
+        new, _ = nn.GRUCell(self.width)(state, x)
+        state = jnp.where(valid[:, None], new, state)
+        return state, state
+
+
+class RecurrentH(nn.Module):
+    """H through each slot p of a row: a linear head on the GRU state after reading the row's valid
+    slots up to p, (s_j, a_j) each, from a zero state. Same shapes as SingletonH."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self, obs, action, valid):
+        gru = nn.scan(MaskedGRU, variable_broadcast="params", split_rngs={"params": False},
+                      in_axes=1, out_axes=1)(self.width)
+        x = jnp.concatenate([obs, action], axis=-1)
+        _, states = gru(jnp.zeros((x.shape[0], self.width), x.dtype), (x, valid))
+        return nn.Dense(1)(states)[..., 0]
+
+
+def history_network(config: HCConfig) -> nn.Module:
+    if config.history == "gru":
+        return RecurrentH(config.gru_width)
+    return SingletonH(config.hidden_dims)
+
+
 # --------------------------------------------------------------------- agent (pure JAX)
 
 
 class HCAgent(struct.PyTreeNode):
-    """SAC on the position-augmented observation (its critic is C) plus b_φ and its target."""
+    """SAC on the position-augmented observation (its critic is C) plus H and its target."""
 
     sac: sac.SAC
-    b_params: Any
-    target_b_params: Any
-    b_opt_state: optax.OptState
-    b: QNetwork = struct.field(pytree_node=False)
+    h_params: Any
+    target_h_params: Any
+    h_opt_state: optax.OptState
+    h: nn.Module = struct.field(pytree_node=False)
     config: HCConfig = struct.field(pytree_node=False)
 
     @classmethod
     @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5))
     def create(cls, key: jax.Array, obs_dim: int, act_dim: int, sac_config: sac.SACConfig,
                config: HCConfig) -> HCAgent:
-        sac_key, b_key = jax.random.split(key)
+        sac_key, h_key = jax.random.split(key)
         agent = sac.SAC.create(sac_key, obs_dim + 1, act_dim, sac_config)
-        b = QNetwork(config.hidden_dims)
-        b_params = b.init(b_key, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))
-        return cls(sac=agent, b_params=b_params, target_b_params=b_params,
-                   b_opt_state=agent.critic_tx.init(b_params), b=b, config=config)
+        h = history_network(config)
+        h_params = h.init(h_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
+                          jnp.ones((1, 1), bool))
+        return cls(sac=agent, h_params=h_params, target_h_params=h_params,
+                   h_opt_state=agent.critic_tx.init(h_params), h=h, config=config)
 
 
 def with_position(obs: jax.Array, position: jax.Array, norm: float) -> jax.Array:
@@ -166,61 +230,62 @@ def sample_batch(key: jax.Array, data: dict, cols: dict, oldest: int | jax.Array
     }
 
 
-def step_values(b: QNetwork, params, batch: dict) -> jax.Array:
-    """b(s_j, a_j) on the interval slots, 0 on invalid ones: (rows, length)."""
-    return jnp.where(batch["valid"], b.apply(params, batch["grid_obs"], batch["grid_action"]), 0.0)
+def through_slots(h: nn.Module, params, batch: dict) -> jax.Array:
+    """H of each row's interval through each of its slots (that slot included): (rows, length)."""
+    return h.apply(params, batch["grid_obs"], batch["grid_action"], batch["valid"])
 
 
-def history(values: jax.Array, batch: dict) -> jax.Array:
-    """h_t of the TD steps from `step_values`: the sum of b over the earlier slots of their
-    interval (exactly 0 at an interval start)."""
-    before = jnp.pad(jnp.cumsum(values, axis=1)[:, :-1], ((0, 0), (1, 0)))
+def history(through: jax.Array, batch: dict) -> jax.Array:
+    """h_t of the TD steps from `through_slots`: H of the earlier slots of their interval, exactly
+    0 at an interval start (where no valid slot comes before)."""
+    earlier = (jnp.cumsum(batch["valid"], axis=1) - batch["valid"]) > 0
+    before = jnp.where(earlier, jnp.pad(through[:, :-1], ((0, 0), (1, 0))), 0.0)
     return before[batch["row"], batch["slot"]]
 
 
-def next_history(b: QNetwork, params, batch: dict) -> jax.Array:
-    """H of the next context: 0 where the TD step ends its interval, else h_t + b(s_t, a_t)."""
-    through = jnp.cumsum(step_values(b, params, batch), axis=1)[batch["row"], batch["slot"]]
-    return jnp.where(batch["end"], 0.0, through)
+def next_history(through: jax.Array, batch: dict) -> jax.Array:
+    """H of the next context: 0 where the TD step ends its interval, else H through its slot."""
+    return jnp.where(batch["end"], 0.0, through[batch["row"], batch["slot"]])
 
 
-def interval_error(values: jax.Array, batch: dict) -> jax.Array:
-    """The regulariser from `step_values`: the mean over the complete intervals of the batch of
-    (Σ_{j∈I} b(s_j, a_j) − R_I)²; 0 if none is complete."""
-    error = jnp.square(values.sum(1) - batch["row_reward"])
+def interval_error(through: jax.Array, batch: dict) -> jax.Array:
+    """The regulariser from `through_slots`: the mean over the complete intervals of the batch of
+    (H(I) − R_I)²; 0 if none is complete. H stays put after a row's last valid slot, so the
+    last slot holds H(I)."""
+    error = jnp.square(through[:, -1] - batch["row_reward"])
     return jnp.where(batch["complete"], error, 0.0).sum() / jnp.maximum(batch["complete"].sum(), 1)
 
 
 def update_step(agent: HCAgent, batch: dict, norm: float) -> tuple[HCAgent, dict[str, jax.Array]]:
-    """One HC step (see the module docstring): b_φ's step, then SAC's on C, the actor and α, both
+    """One HC step (see the module docstring): H's step, then SAC's on C, the actor and α, both
     from the parameters before the step."""
     s, cfg = agent.sac, agent.sac.config
     position = batch["slot"]
     next_position = jnp.where(batch["end"], 0, position + 1)
     obs = with_position(batch["obs"], position, norm)
     next_obs = with_position(batch["next_obs"], next_position, norm)
-    next_h = next_history(agent.b, agent.target_b_params, batch)
+    next_h = next_history(through_slots(agent.h, agent.target_h_params, batch), batch)
     _, critic_key, _ = sac.step_keys(s)  # the a' that sac.update_step draws for its target
     target = batch["reward"] + cfg.gamma * batch["discount"] * (
         next_h + sac.soft_value(s, next_obs, critic_key))
     c = s.critic.apply(s.critic_params, obs, batch["action"])
 
-    def b_loss_fn(params):
-        values = step_values(agent.b, params, batch)
-        h, reg = history(values, batch), interval_error(values, batch)
+    def h_loss_fn(params):
+        through = through_slots(agent.h, params, batch)
+        h, reg = history(through, batch), interval_error(through, batch)
         return jnp.square(h + c - target).sum(axis=0).mean() + agent.config.reg_coef * reg, (h, reg)
 
-    (_, (h, reg)), grads = jax.value_and_grad(b_loss_fn, has_aux=True)(agent.b_params)
-    updates, b_opt_state = s.critic_tx.update(grads, agent.b_opt_state)
-    b_params = optax.apply_updates(agent.b_params, updates)
-    target_b_params = optax.incremental_update(b_params, agent.target_b_params, cfg.tau)
+    (_, (h, reg)), grads = jax.value_and_grad(h_loss_fn, has_aux=True)(agent.h_params)
+    updates, h_opt_state = s.critic_tx.update(grads, agent.h_opt_state)
+    h_params = optax.apply_updates(agent.h_params, updates)
+    target_h_params = optax.incremental_update(h_params, agent.target_h_params, cfg.tau)
 
     shifted = batch["reward"] + cfg.gamma * batch["discount"] * next_h - h
     s, metrics = sac.update_step(s, {"obs": obs, "action": batch["action"],
                                      "reward": jax.lax.stop_gradient(shifted),
                                      "next_obs": next_obs, "discount": batch["discount"]})
-    agent = agent.replace(sac=s, b_params=b_params, target_b_params=target_b_params,
-                          b_opt_state=b_opt_state)
+    agent = agent.replace(sac=s, h_params=h_params, target_h_params=target_h_params,
+                          h_opt_state=h_opt_state)
     return agent, {**metrics, "hc_h": h.mean(), "hc_reg": reg}
 
 
