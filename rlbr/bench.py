@@ -165,7 +165,8 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
     ms = {k: 1e3 * v * per_k for k, v in result.items() if k.endswith("_s") and k != "checkpoint_s"}
     settings = "".join(f" {item}" for item in bc.overrides)
     print(f"rlbr bench: {bc.env} bags={bc.bags} method={bc.method}{settings} "
-          f"device={jax.devices()[0]} (best of {bc.repeats} interleaved blocks of {bc.steps} steps)")
+          f"device={jax.devices()[0]} "
+          f"(best of {bc.repeats} interleaved blocks of {bc.steps} steps)")
     if "env" in bc.what:
         result["wrapped_over_raw_speed"] = result["raw_env_s"] / result["wrapped_env_s"]
         print(f"  raw env step           {ms['raw_env_s']:9.1f} ms / 1k steps")
