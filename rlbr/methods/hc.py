@@ -5,8 +5,8 @@ ends at every bag end, and gap steps join the next interval (so overlap steps be
 earlier one), §7.3 "Bag adaptation for our SAC". For step t of an interval that started at t_i:
 
 - H is the sum h_t = Σ_{j=t_i}^{t−1} b_φ(s_j, a_j) over the interval so far (zero at its start),
-  or with `history="gru"` a GRU read over (s_j, a_j), j = t_i..t−1, and a linear head on its
-  last state (HC's RNN form; zero at the start too, where there is nothing to read);
+  or with `history="gru"` a GRU read over (s_j, a_j), j = t_i..t−1, and (t − t_i) x a linear
+  head on its last state (HC's RNN form; zero at the start too, where there is nothing to read);
   C(s⁺_t, a_t) is SAC's twin critic, where s⁺ is s with the position in the interval appended,
   (t − t_i) / `norm`, the Π_s policy input; the actor reads s⁺ too;
 - TD target y = r_t + γ·discount·[H̄' + C̄(s⁺', a') − α log π(a'|s⁺')], a' ~ π(·|s⁺'),
@@ -146,8 +146,12 @@ class MaskedGRU(nn.Module):
 
 
 class RecurrentH(nn.Module):
-    """H through each slot p of a row: a linear head on the GRU state after reading the row's valid
-    slots up to p, (s_j, a_j) each, from a zero state. Same shapes as SingletonH."""
+    """H through each slot p of a row: n_p x a linear head on the GRU state after reading the n_p
+    valid slots up to p, (s_j, a_j) each, from a zero state. Same shapes as SingletonH.
+
+    The head reads out the mean reward of the steps read and n_p scales it to their sum, as the
+    singleton's sum scales: a bare head on a tanh-bounded state grew too slowly for bag rewards
+    of -1000s (Pendulum-v1 traj: H near -230 after 17k steps, the regulariser near 1.3e6)."""
 
     width: int
 
@@ -157,7 +161,7 @@ class RecurrentH(nn.Module):
                       in_axes=1, out_axes=1)(self.width)
         x = jnp.concatenate([obs, action], axis=-1)
         _, states = gru(jnp.zeros((x.shape[0], self.width), x.dtype), (x, valid))
-        return nn.Dense(1)(states)[..., 0]
+        return jnp.cumsum(valid, axis=1) * nn.Dense(1)(states)[..., 0]
 
 
 def history_network(config: HCConfig) -> nn.Module:
