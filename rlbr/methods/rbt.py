@@ -23,8 +23,9 @@ Schedule (`update`): nothing until a bag has settled; the first call pre-trains 
 `pretrain_steps` and relabels every live settled step. Then every `train_every` env steps:
 `train_steps` gradient steps, a relabel of the steps that settled since the previous round, and
 the next `refresh_steps` of a rolling refresh that sweeps over every live settled step (so the
-refresh costs the same per round at any buffer size; a sweep takes size / refresh_steps rounds). `label` gives new steps the uniform share R(B)/|B| until the model is
-first trained and the model's r̂ afterwards, so SAC never sees unlabelled steps.
+refresh costs the same per round at any buffer size; a sweep takes size / refresh_steps rounds).
+`label` gives new steps the uniform share R(B)/|B| until the model is first trained and the
+model's r̂ afterwards, so SAC never sees unlabelled steps.
 """
 
 from __future__ import annotations
