@@ -24,6 +24,10 @@ Schedule (`update`): nothing until a bag has settled; the first call pre-trains 
 `train_steps` gradient steps, a relabel of the steps that settled since the previous round, and
 the next `refresh_steps` of a rolling refresh that sweeps over every live settled step (so the
 refresh costs the same per round at any buffer size; a sweep takes size / refresh_steps rounds).
+The steps that settled since the previous round were labelled by the previous model as they
+settled; relabelling them at once gives the newest data the new model's r̂ rather than waiting
+for the sweep, for 72 ms per 1000 env steps (bench_relabel's "relabel new steps", under load:
+benchmarks/results/speed/relabel-1M.txt).
 `label` gives new steps the uniform share R(B)/|B| until the model is first trained and the
 model's r̂ afterwards, so SAC never sees unlabelled steps.
 """
