@@ -35,8 +35,8 @@ worker() {  # worker CORE: runs every job no other worker has claimed (mkdir is 
     mkdir "$OUT/claims/$name" 2>/dev/null || continue
     log="$OUT/logs/$name.log"
     echo "$(date -u +%FT%TZ) core $1: rlbr train $args"
-    nice -n 10 taskset -c "$1" rlbr train $args ${EXTRA:-} --out "$OUT" --resume --no-progress >> "$log" 2>&1 \
-      || echo "$(date -u +%FT%TZ) core $1: FAILED ($log): $args"
+    nice -n 10 taskset -c "$1" rlbr train $args ${EXTRA:-} --out "$OUT" --resume --no-progress \
+      >> "$log" 2>&1 || echo "$(date -u +%FT%TZ) core $1: FAILED ($log): $args"
   done
 }
 for core in ${CORES:-0 1}; do worker "$core" & done; wait

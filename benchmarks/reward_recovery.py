@@ -26,7 +26,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import yaml
 
 from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import ReplayBuffer
@@ -35,7 +34,7 @@ from rlbr.methods import rrd as rrd_lib
 from rlbr.methods.diagnostics import complete_episodes, recovery
 from rlbr.methods.rbt import uniform_share
 from rlbr.train import checkpoint
-from rlbr.experiments.sweep import with_field
+from rlbr.experiments.sweep import with_assignment
 from rlbr.train.config import TrainConfig
 
 RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
@@ -136,8 +135,7 @@ def main() -> None:
                "held_out_steps": int(sum(len(e) for e in held)), "scores": {}}
     config = TrainConfig()
     for item in args.rbt:
-        name, value = item.split("=", 1)
-        config = with_field(config, f"rbt.{name}", yaml.safe_load(value))
+        config = with_assignment(config, f"rbt.{item}")
     for bags in args.bags:
         train, test = bagged_copy(source, kept, bags), bagged_copy(source, held, bags)
         test_idx = np.arange(test.oldest, test.settled)

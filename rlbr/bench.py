@@ -45,19 +45,13 @@ class BenchConfig:
 def train_config(bc: BenchConfig, method: str) -> TrainConfig:
     """The timed run's config: a long run of `method`, with no eval, log or checkpoint inside
     the blocks, and `bc.overrides` applied."""
-    import yaml
-
-    from rlbr.errors import RlbrError
-    from rlbr.experiments.sweep import with_field
+    from rlbr.experiments.sweep import with_assignment
 
     config = TrainConfig(env=bc.env, bags=bc.bags, method=method, steps=10**9,
                          start_steps=bc.warmup, no_progress=True, eval_every=10**9,
                          log_every=10**9, checkpoint_every=10**9)
     for item in bc.overrides:
-        field, sep, value = item.partition("=")
-        if not sep:
-            raise RlbrError(f"rlbr bench: --overrides takes FIELD=VALUE, got {item!r}")
-        config = with_field(config, field, yaml.safe_load(value))
+        config = with_assignment(config, item)
     return config
 
 

@@ -89,6 +89,14 @@ def with_field(obj, dotted: str, value):
     return dataclasses.replace(obj, **{head: coerce(value, typing.get_type_hints(type(obj))[head])})
 
 
+def with_assignment(obj, item: str):
+    """`with_field` from a command-line "FIELD=VALUE", the value read as YAML (as in a spec)."""
+    dotted, sep, value = item.partition("=")
+    if not sep:
+        raise RlbrError(f"expected FIELD=VALUE, got {item!r}")
+    return with_field(obj, dotted, yaml.safe_load(value))
+
+
 def identity(config: TrainConfig) -> dict:
     """What makes a run this run: its resolved config without rlbr sweep's own fields, as JSON."""
     data = json.loads(json.dumps(dataclasses.asdict(config)))
