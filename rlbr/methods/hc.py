@@ -235,15 +235,16 @@ def sample_batch(key: jax.Array, data: dict, cols: dict, oldest: int | jax.Array
 
 
 def through_slots(h: nn.Module, params, batch: dict) -> jax.Array:
-    """H of each row's interval through each of its slots (that slot included): (rows, length)."""
+    """H of each row's interval through each of its slots (that slot included): (rows, length).
+    Both forms give exactly 0 before a row's first valid slot (a sum of nothing, or 0 steps
+    read), so H before a slot is the previous slot's value."""
     return h.apply(params, batch["grid_obs"], batch["grid_action"], batch["valid"])
 
 
 def history(through: jax.Array, batch: dict) -> jax.Array:
     """h_t of the TD steps from `through_slots`: H of the earlier slots of their interval, exactly
     0 at an interval start (where no valid slot comes before)."""
-    earlier = (jnp.cumsum(batch["valid"], axis=1) - batch["valid"]) > 0
-    before = jnp.where(earlier, jnp.pad(through[:, :-1], ((0, 0), (1, 0))), 0.0)
+    before = jnp.pad(through[:, :-1], ((0, 0), (1, 0)))
     return before[batch["row"], batch["slot"]]
 
 
