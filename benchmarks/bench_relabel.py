@@ -3,8 +3,8 @@ rolling refresh slice, per 1000 env steps, against the 1000 SAC updates of the s
 
 With the defaults (train_every 1000, refresh_steps 10,000) each 1000 env steps cost one round of
 `train_steps` gradient steps, a relabel of the ~1000 new steps, and a refresh of 10,000 steps
-(the whole buffer with refresh_steps None, as the paper profile). Synthetic 1000-step episodes with bags
-of 100 (obs 17, act 6, as bench_buffer.py). Also times the full refresh (every live step
+(the whole buffer with refresh_steps None, as the paper profile). Synthetic 1000-step episodes
+with bags of 100 (obs 17, act 6, as bench_buffer.py). Also times the full refresh (every live step
 relabelled at once). With `--profile paper` it times what the issue asks of the published model,
 one gradient step and the full relabel (a round is `train_steps` such steps); `--micro-batches 8`
 slices each step's windows (rbt.micro_batches), without which that step asks for 18.5 GB.
@@ -52,16 +52,17 @@ def main() -> None:
     for _ in range(args.capacity // 100_000):
         add_steps(buf, rng, 100_000)
     config = apply_profile(TrainConfig(), args.profile)
-    config = dataclasses.replace(config, bags="fixed:100",
-                                 rbt=dataclasses.replace(config.rbt, micro_batches=args.micro_batches))
+    rbt = dataclasses.replace(config.rbt, micro_batches=args.micro_batches)
+    config = dataclasses.replace(config, bags="fixed:100", rbt=rbt)
     c = config.rbt
     method = RBT(config, OBS, ACT)
     refresh = buf.size if c.refresh_steps is None else c.refresh_steps
     lo = buf.settled - c.train_every
 
+    per = "" if args.profile == "paper" else f", per {c.train_every} env steps"
     print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}, "
-          f"{c.micro_batches} micro-batches) on a {buf.size:,}-step buffer, per {c.train_every} "
-          f"env steps (best of {args.repeats}):", flush=True)
+          f"{c.micro_batches} micro-batches) on a {buf.size:,}-step buffer{per} "
+          f"(best of {args.repeats}):", flush=True)
 
     def timed(label: str, fn, repeats: int = args.repeats) -> float:
         """Times fn and prints the line at once, so that a run cut short still reports."""
@@ -89,8 +90,9 @@ def main() -> None:
                   lambda: sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled,
                                      mirror.capacity, c.train_every)[0])
     full_relabel()
-    print(f"  RBT per {c.train_every} env steps {1e3 * total:.1f} ms = {total / sac_s:.2f}x the SAC "
-          f"updates; the loop with RBT costs about {1 + total / sac_s:.2f}x the SAC updates alone")
+    print(f"  RBT per {c.train_every} env steps {1e3 * total:.1f} ms = {total / sac_s:.2f}x the "
+          f"SAC updates; the loop with RBT costs about {1 + total / sac_s:.2f}x the SAC updates "
+          "alone")
 
 
 if __name__ == "__main__":
