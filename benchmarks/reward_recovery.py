@@ -8,8 +8,9 @@ step rewards, exactly as the bagged-reward wrapper cuts them. Models train on th
 episodes' bags only; Pearson r and the mean |Σ_B r̂ − R(B)| are measured on the held-out ones.
 
 Models: `uniform` (R(B)/|B| on each step), `linear` (least squares of bag sums on the features
-obs, action, action², next_obs − obs, 1: the anchor), `rrd`, `rbt` and its three ablations, each
-with its default configuration (TrainConfig defaults) and the gradient steps given.
+obs, action, action², next_obs − obs, 1: the anchor), `linear-terminated` (the same plus the
+terminated flag: on Hopper a ceiling, see the results README), `rrd`, `rbt` and its three
+ablations, each with its default configuration (TrainConfig defaults) and the gradient steps given.
 
     python benchmarks/reward_recovery.py RUN_DIR --bags fixed:25 fixed:100 traj --out results.json
 """
@@ -58,16 +59,21 @@ def bagged_copy(source: ReplayBuffer, episodes: list[np.ndarray], bags: str) -> 
     return out
 
 
-def features(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
+def features(buffer: ReplayBuffer, idx: np.ndarray, terminated: bool = False) -> np.ndarray:
+    """The anchor's features; with `terminated`, also Gymnasium's terminated flag, which is
+    where Hopper withholds its healthy bonus (the `linear-terminated` ceiling)."""
     rows = buffer.rows(idx)
     a = buffer.action[rows]
-    return np.concatenate([buffer.obs[rows], a, a * a, buffer.next_obs[rows] - buffer.obs[rows],
-                           np.ones((len(idx), 1), np.float32)], axis=1).astype(np.float64)
+    parts = [buffer.obs[rows], a, a * a, buffer.next_obs[rows] - buffer.obs[rows],
+             np.ones((len(idx), 1), np.float32)]
+    if terminated:
+        parts.append(buffer.terminated[rows, None].astype(np.float32))
+    return np.concatenate(parts, axis=1).astype(np.float64)
 
 
-def linear_anchor(train: ReplayBuffer) -> np.ndarray:
+def linear_anchor(train: ReplayBuffer, terminated: bool = False) -> np.ndarray:
     """Weights w with Σ_B φ·w ≈ R(B) in least squares (a tiny ridge keeps it well posed)."""
-    phi = features(train, np.arange(train.oldest, train.settled))
+    phi = features(train, np.arange(train.oldest, train.settled), terminated)
     table = train.bags()
     cs = np.concatenate([np.zeros((1, phi.shape[1])), np.cumsum(phi, axis=0)])
     bag_phi = cs[table.end - train.oldest + 1] - cs[table.start - train.oldest]
@@ -93,8 +99,15 @@ def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int,
 
 
 def score(predicted: np.ndarray, test: ReplayBuffer) -> dict[str, float]:
-    truth = test.step_reward[test.rows(np.arange(test.oldest, test.settled))]
-    return recovery(predicted, truth, test.bags(), test.oldest)
+    """recovery()'s scores, and Pearson r and the mean miss r̂ − r split by the terminated flag
+    (Hopper's terminal step lacks the healthy bonus, a term no model of (s, a) alone can see)."""
+    rows = test.rows(np.arange(test.oldest, test.settled))
+    truth, end = test.step_reward[rows], test.terminated[rows].astype(bool)
+    miss = predicted - truth
+    return {**recovery(predicted, truth, test.bags(), test.oldest),
+            "pearson_nonterminal": float(np.corrcoef(predicted[~end], truth[~end])[0, 1]),
+            "miss_terminal": float(miss[end].mean()) if end.any() else float("nan"),
+            "miss_nonterminal": float(miss[~end].mean())}
 
 
 def git_sha() -> str:
@@ -110,7 +123,8 @@ def main() -> None:
     parser.add_argument("run", type=Path, help="run directory whose checkpoint holds the data")
     parser.add_argument("--bags", nargs="+", default=["fixed:25", "fixed:100", "traj"])
     parser.add_argument("--models", nargs="+",
-                        default=["uniform", "linear", "rrd", *RBT_VARIANTS])
+                        default=["uniform", "linear", "rrd", *RBT_VARIANTS],
+                        help="also: linear-terminated (the anchor plus the terminated flag)")
     parser.add_argument("--rbt-steps", type=int, default=2000)
     parser.add_argument("--rrd-steps", type=int, default=10000)
     parser.add_argument("--holdout", type=int, default=5, help="every k-th episode is held out")
@@ -143,8 +157,9 @@ def main() -> None:
             start = time.perf_counter()
             if name == "uniform":
                 predicted = uniform_share(test, test_idx)
-            elif name == "linear":
-                predicted = features(test, test_idx) @ linear_anchor(train)
+            elif name in ("linear", "linear-terminated"):
+                flag = name == "linear-terminated"
+                predicted = features(test, test_idx, flag) @ linear_anchor(train, flag)
             else:
                 steps = args.rrd_steps if name == "rrd" else args.rbt_steps
                 model = train_model(name, dataclasses.replace(config, bags=bags), train, steps,
@@ -153,8 +168,10 @@ def main() -> None:
             scores = {**score(np.asarray(predicted, np.float64), test),
                       "seconds": round(time.perf_counter() - start, 1)}
             results["scores"].setdefault(bags, {})[name] = scores
-            print(f"{bags:10s} {name:12s} r = {scores['recovery_pearson']:.3f}  bag-sum error "
-                  f"{scores['recovery_bag_error']:.3f}  ({scores['seconds']} s)", flush=True)
+            print(f"{bags:10s} {name:17s} r = {scores['recovery_pearson']:.4f}  bag-sum error "
+                  f"{scores['recovery_bag_error']:.3f}  non-terminal r "
+                  f"{scores['pearson_nonterminal']:.4f}  terminal miss "
+                  f"{scores['miss_terminal']:+.2f}  ({scores['seconds']} s)", flush=True)
             args.out.write_text(json.dumps(results, indent=1))
 
 
