@@ -100,7 +100,8 @@ def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int,
 
 def score(predicted: np.ndarray, test: ReplayBuffer) -> dict[str, float]:
     """recovery()'s scores, and Pearson r and the mean miss r̂ − r split by the terminated flag
-    (Hopper's terminal step lacks the healthy bonus, a term no model of (s, a) alone can see)."""
+    (Hopper's terminal step lacks the healthy bonus: a threshold on s', which the anchor's linear
+    features cannot express)."""
     rows = test.rows(np.arange(test.oldest, test.settled))
     truth, end = test.step_reward[rows], test.terminated[rows].astype(bool)
     miss = predicted - truth
