@@ -81,21 +81,27 @@ def linear_anchor(train: ReplayBuffer, terminated: bool = False) -> np.ndarray:
     return np.linalg.solve(gram, bag_phi.T @ table.reward.astype(np.float64))
 
 
-def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int, seed: int):
-    """The named method's reward model fitted on `train`; returns the method (it predicts)."""
+def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int, seed: int,
+                every: int | None = None):
+    """Fit the named method's reward model on `train` for `steps` gradient steps, yielding
+    (steps done, method) after every `every` of them (None: once, at the end)."""
     method = METHODS[name](dataclasses.replace(config, method=name, seed=seed), train.obs_dim,
                            train.act_dim)
-    rng = np.random.default_rng(seed)
-    if name in RBT_VARIANTS:
-        method.fit(train, rng, steps)
-    else:  # rrd: the same gradient steps its update bursts take, `steps` of them
-        c, table = method.rrd, rrd_lib.settled_bags(train)
-        for done in range(0, steps, c.scan_steps):
-            n = min(c.scan_steps, steps - done)
-            batches = rrd_lib.sample_bags(train, table, rng, (n, c.bags_per_step), c.sample_size,
-                                          c.length_weighted)
-            method.learner, _ = rrd_lib.update(method.learner, batches)
-    return method
+    rng, table = np.random.default_rng(seed), None
+    chunk = every or steps
+    for done in range(0, steps, chunk):
+        n = min(chunk, steps - done)
+        if name in RBT_VARIANTS:
+            method.fit(train, rng, n)
+        else:  # rrd: the same gradient steps its update bursts take, `n` of them
+            c = method.rrd
+            table = rrd_lib.settled_bags(train) if table is None else table
+            for burst in range(0, n, c.scan_steps):
+                m = min(c.scan_steps, n - burst)
+                batches = rrd_lib.sample_bags(train, table, rng, (m, c.bags_per_step),
+                                              c.sample_size, c.length_weighted)
+                method.learner, _ = rrd_lib.update(method.learner, batches)
+        yield done + n, method
 
 
 def score(predicted: np.ndarray, test: ReplayBuffer) -> dict[str, float]:
@@ -128,6 +134,8 @@ def main() -> None:
                         help="also: linear-terminated (the anchor plus the terminated flag)")
     parser.add_argument("--rbt-steps", type=int, default=2000)
     parser.add_argument("--rrd-steps", type=int, default=10000)
+    parser.add_argument("--score-every", type=int, default=None, metavar="N",
+                        help="also score learned models every N gradient steps (a curve)")
     parser.add_argument("--holdout", type=int, default=5, help="every k-th episode is held out")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rbt", nargs="*", default=[], metavar="FIELD=VALUE",
@@ -156,18 +164,25 @@ def main() -> None:
         test_idx = np.arange(test.oldest, test.settled)
         for name in args.models:
             start = time.perf_counter()
-            if name == "uniform":
-                predicted = uniform_share(test, test_idx)
-            elif name in ("linear", "linear-terminated"):
+            if name in ("uniform", "linear", "linear-terminated"):
                 flag = name == "linear-terminated"
-                predicted = features(test, test_idx, flag) @ linear_anchor(train, flag)
+                predicted = (uniform_share(test, test_idx) if name == "uniform" else
+                             features(test, test_idx, flag) @ linear_anchor(train, flag))
+                scores = {**score(np.asarray(predicted, np.float64), test),
+                          "seconds": round(time.perf_counter() - start, 1)}
             else:
                 steps = args.rrd_steps if name == "rrd" else args.rbt_steps
-                model = train_model(name, dataclasses.replace(config, bags=bags), train, steps,
-                                    args.seed)
-                predicted = model.predict(test, test.oldest, test.settled)
-            scores = {**score(np.asarray(predicted, np.float64), test),
-                      "seconds": round(time.perf_counter() - start, 1)}
+                curve = []
+                for done, model in train_model(name, dataclasses.replace(config, bags=bags),
+                                               train, steps, args.seed, args.score_every):
+                    predicted = model.predict(test, test.oldest, test.settled)
+                    curve.append({"steps": done, **score(np.asarray(predicted, np.float64), test),
+                                  "seconds": round(time.perf_counter() - start, 1)})
+                    if done < steps:
+                        print(f"  {name} after {done} steps: r = "
+                              f"{curve[-1]['recovery_pearson']:.4f} ({curve[-1]['seconds']} s)",
+                              flush=True)
+                scores = {**curve[-1], "curve": curve[:-1]} if len(curve) > 1 else curve[-1]
             results["scores"].setdefault(bags, {})[name] = scores
             print(f"{bags:10s} {name:17s} r = {scores['recovery_pearson']:.4f}  bag-sum error "
                   f"{scores['recovery_bag_error']:.3f}  non-terminal r "
