@@ -172,6 +172,19 @@ def test_bidirectional_layer_sees_the_future():
         assert np.abs(after[:, -1] - before[:, -1]).min() > 1e-6
 
 
+def test_without_the_time_embedding_r_hat_ignores_the_timesteps():
+    """Shifting every timestep of a window moves r̂ with the embedding and leaves it exactly the
+    same without it (so a bag's place in the episode cannot steer its split)."""
+    buf = fill(ReplayBuffer(1000, OBS, ACT), 4, 40)
+    w = buf.sample_windows(np.random.default_rng(0), 8, W)
+    shifted = dataclasses.replace(w, timestep=w.timestep + 7)
+    for cls in (RBT, RBTNoBidir):
+        for timed in (True, False):
+            learner = make(cls, config=dataclasses.replace(TINY, time_embedding=timed)).learner
+            moved = np.abs(r_hat(learner, shifted) - r_hat(learner, w))
+            assert (moved.min() > 1e-6) if timed else (moved.max() == 0)
+
+
 # --------------------------------------------------------------------- learning
 
 

@@ -80,6 +80,13 @@ class RBTConfig:
     layer (ours; [P][C]: none, i.e. 0). It breaks the layer's flat optimum (transformer.py): on
     Hopper data with fixed:100 bags, held-out r after 1000 steps was 0.58, 0.61, 0.89, 0.95 at
     0, 2, 5, 10 (the MLP head of rbt-nobidir: 0.95)."""
+    time_embedding: bool = True
+    """Add the episode-timestep embedding to the tokens ([P][C]: yes). Fixed-length bags start at
+    multiples of their length, so the timestep also tells a step's place in its bag, and a model
+    that reads it can split a bag's reward by place rather than by what happened: on Hopper data
+    with fixed:25 bags held-out r after 4000 steps was 0.980 with it and 0.987 without
+    (benchmarks/results/reward-recovery). Kept on by default, as published, until a learning
+    benchmark says otherwise."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     lr: float = 1e-3
@@ -173,7 +180,7 @@ class RBTLearner(struct.PyTreeNode):
             mlp_ratio=config.mlp_ratio, dropout=config.dropout,
             max_timestep=config.max_episode_steps, bidirectional=bidirectional,
             state_head=state_head, reward_temperature=config.reward_temperature,
-            self_bias=config.self_bias)
+            self_bias=config.self_bias, time_embedding=config.time_embedding)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                             jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool))

@@ -75,13 +75,15 @@ class RewardBagTransformer(nn.Module):
     """Divisor of q·k in the bidirectional layer; None: sqrt(width)."""
     self_bias: float = 0.0
     """Initial value of a learned logit added to q_t·k_t (each step's attention to itself)."""
+    time_embedding: bool = True
+    """Add the episode-timestep embedding to every token; without it every step reads row 0."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, deterministic: bool = True):
         batch, length = mask.shape
         d = self.width
         time = nn.Embed(self.max_timestep + 1, d, name="timestep_embed")(
-            jnp.clip(timestep, 0, self.max_timestep))
+            jnp.clip(timestep, 0, self.max_timestep) * self.time_embedding)
         s = nn.Dense(d, name="obs_embed")(obs) + time
         a = nn.Dense(d, name="action_embed")(action) + time
         x = jnp.stack([s, a], axis=2).reshape(batch, 2 * length, d)  # s_0, a_0, s_1, a_1, ...
