@@ -84,9 +84,9 @@ class RBTConfig:
     """Add the episode-timestep embedding to the tokens ([P][C]: yes). Fixed-length bags start at
     multiples of their length, so the timestep also tells a step's place in its bag, and a model
     that reads it can split a bag's reward by place rather than by what happened: on Hopper data
-    with fixed:25 bags held-out r after 4000 steps was 0.980 with it and 0.987 without
-    (benchmarks/results/reward-recovery). Kept on by default, as published, until a learning
-    benchmark says otherwise."""
+    with fixed:25 bags held-out r after 20k steps was 0.986 with it and 0.993 without (the linear
+    anchor: 0.991; benchmarks/results/reward-recovery). Kept on by default, as published, until
+    a learning benchmark says otherwise."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     lr: float = 1e-3
