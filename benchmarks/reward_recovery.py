@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import platform
 import subprocess
@@ -83,25 +84,25 @@ def linear_anchor(train: ReplayBuffer, terminated: bool = False) -> np.ndarray:
 
 def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int, seed: int,
                 every: int | None = None):
-    """Fit the named method's reward model on `train` for `steps` gradient steps, yielding
-    (steps done, method) after every `every` of them (None: once, at the end)."""
+    """Fit the named method's reward model on `train` for `steps` gradient steps (the steps its
+    training rounds take), yielding (steps done, method) after every `every` of them (None:
+    once, at the end)."""
     method = METHODS[name](dataclasses.replace(config, method=name, seed=seed), train.obs_dim,
                            train.act_dim)
-    rng, table = np.random.default_rng(seed), None
+    rng = np.random.default_rng(seed)
+    fit = (functools.partial(method.fit, train) if name in RBT_VARIANTS else
+           functools.partial(method.fit, train, rrd_lib.settled_bags(train)))
     chunk = every or steps
     for done in range(0, steps, chunk):
         n = min(chunk, steps - done)
-        if name in RBT_VARIANTS:
-            method.fit(train, rng, n)
-        else:  # rrd: the same gradient steps its update bursts take, `n` of them
-            c = method.rrd
-            table = rrd_lib.settled_bags(train) if table is None else table
-            for burst in range(0, n, c.scan_steps):
-                m = min(c.scan_steps, n - burst)
-                batches = rrd_lib.sample_bags(train, table, rng, (m, c.bags_per_step),
-                                              c.sample_size, c.length_weighted)
-                method.learner, _ = rrd_lib.update(method.learner, batches)
+        fit(rng, n)
         yield done + n, method
+
+
+def timed_score(predicted: np.ndarray, test: ReplayBuffer, start: float) -> dict[str, float]:
+    """score() and the seconds since `start`."""
+    return {**score(np.asarray(predicted, np.float64), test),
+            "seconds": round(time.perf_counter() - start, 1)}
 
 
 def score(predicted: np.ndarray, test: ReplayBuffer) -> dict[str, float]:
@@ -164,20 +165,19 @@ def main() -> None:
         test_idx = np.arange(test.oldest, test.settled)
         for name in args.models:
             start = time.perf_counter()
-            if name in ("uniform", "linear", "linear-terminated"):
+            if name == "uniform":
+                scores = timed_score(uniform_share(test, test_idx), test, start)
+            elif name in ("linear", "linear-terminated"):
                 flag = name == "linear-terminated"
-                predicted = (uniform_share(test, test_idx) if name == "uniform" else
-                             features(test, test_idx, flag) @ linear_anchor(train, flag))
-                scores = {**score(np.asarray(predicted, np.float64), test),
-                          "seconds": round(time.perf_counter() - start, 1)}
+                scores = timed_score(features(test, test_idx, flag) @ linear_anchor(train, flag),
+                                     test, start)
             else:
                 steps = args.rrd_steps if name == "rrd" else args.rbt_steps
                 curve = []
                 for done, model in train_model(name, dataclasses.replace(config, bags=bags),
                                                train, steps, args.seed, args.score_every):
-                    predicted = model.predict(test, test.oldest, test.settled)
-                    curve.append({"steps": done, **score(np.asarray(predicted, np.float64), test),
-                                  "seconds": round(time.perf_counter() - start, 1)})
+                    curve.append({"steps": done, **timed_score(
+                        model.predict(test, test.oldest, test.settled), test, start)})
                     if done < steps:
                         print(f"  {name} after {done} steps: r = "
                               f"{curve[-1]['recovery_pearson']:.4f} ({curve[-1]['seconds']} s)",

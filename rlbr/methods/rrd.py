@@ -269,18 +269,24 @@ class RRD(Method):
         if len(table.id) == 0 or self.steps_per_update == 0:
             return dict(self.metrics)
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
-        total = 0.0
-        for done in range(0, self.steps_per_update, c.scan_steps):
-            n = min(c.scan_steps, self.steps_per_update - done)
-            batches = sample_bags(buffer, table, rng, (n, c.bags_per_step), c.sample_size,
-                                  c.length_weighted)
-            self.learner, metrics = update(self.learner, batches)
-            total += float(metrics["rrd_loss"]) * n
-        self.metrics["rrd_loss"] = total / self.steps_per_update
+        self.metrics.update(self.fit(buffer, table, rng, self.steps_per_update))
         if env_step >= self.next_recovery:
             self.metrics.update(self.recovery(buffer, table))
             self.next_recovery = env_step + c.recovery_every
         return dict(self.metrics)
+
+    def fit(self, buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
+            steps: int) -> dict[str, float]:
+        """`steps` gradient steps on bags of `table`, in scans of at most `scan_steps` (also
+        offline: benchmarks/reward_recovery.py); returns the mean loss."""
+        c, total = self.rrd, 0.0
+        for done in range(0, steps, c.scan_steps):
+            n = min(c.scan_steps, steps - done)
+            batches = sample_bags(buffer, table, rng, (n, c.bags_per_step), c.sample_size,
+                                  c.length_weighted)
+            self.learner, metrics = update(self.learner, batches)
+            total += float(metrics["rrd_loss"]) * n
+        return {"rrd_loss": total / steps}
 
     def recovery(self, buffer: ReplayBuffer, table: BagTable) -> dict[str, float]:
         """The diagnostics on the latest `recovery_steps` settled steps: recent steps that the
