@@ -182,6 +182,10 @@ def main() -> None:
                         print(f"  {name} after {done} steps: r = "
                               f"{curve[-1]['recovery_pearson']:.4f} ({curve[-1]['seconds']} s)",
                               flush=True)
+                        # A long fit that is stopped still leaves its curve so far.
+                        results["scores"].setdefault(bags, {})[name] = {**curve[-1],
+                                                                        "curve": curve[:-1]}
+                        args.out.write_text(json.dumps(results, indent=1))
                 scores = {**curve[-1], "curve": curve[:-1]} if len(curve) > 1 else curve[-1]
             results["scores"].setdefault(bags, {})[name] = scores
             print(f"{bags:10s} {name:17s} r = {scores['recovery_pearson']:.4f}  bag-sum error "
