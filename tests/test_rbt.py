@@ -201,7 +201,8 @@ def trained():
 def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(trained):
     """On the training bags, per-bag sums of r̂ match the bag rewards; on held-out episodes,
     r̂ correlates with the hidden step reward far better than the uniform share does (measured:
-    r about 0.8 against 0.45; bag-sum error about 0.2 of the mean |R(B)|)."""
+    r 0.999 against 0.449; held-out bag-sum error 0.10 against a mean |R(B)| of 4.1; with the
+    timestep embedding on, 0.996 and 0.32)."""
     method, buf, metrics = trained
     assert method.learner.step == 600
     train = method.recovery(buf, buf.oldest, buf.settled)

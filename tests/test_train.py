@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -224,3 +225,29 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capsys, damage):
     line = _error_line(capsys)
     assert "checkpoint" in line or "buffer" in line
     assert not (directory / "summary.json").exists()  # refused, not overwritten
+
+
+def test_runs_saved_before_a_default_changed_keep_the_value_they_ran_with(tmp_path):
+    """rbt.time_embedding's default went from on to off. A spec.json written before the field
+    existed resumes and sweeps as the run it was (with the embedding); runs of methods that
+    never read the rbt section are unaffected."""
+    from rlbr.experiments.sweep import Run, run_status
+    from rlbr.train.config import from_saved
+    from rlbr.train.loop import _resumed_config
+
+    assert not TrainConfig().rbt.time_embedding
+    for method, status in (("rbt", "conflict"), ("rbt-none", "conflict"), ("uniform", "partial")):
+        config = TrainConfig(method=method, out=str(tmp_path))
+        saved = json.loads(json.dumps(dataclasses.asdict(config)))
+        del saved["rbt"]["time_embedding"]
+        legacy = method != "uniform"
+        assert from_saved(saved).rbt.time_embedding == legacy
+        assert _resumed_config(config, saved).rbt.time_embedding == legacy
+        directory = run_path(config.out, config.env, config.bags, method, config.seed)
+        directory.mkdir(parents=True)
+        (directory / "spec.json").write_text(json.dumps({"config": saved}))
+        assert run_status(Run(config)) == status
+        saved["rbt"]["time_embedding"] = False  # written since: taken as it is
+        assert not from_saved(saved).rbt.time_embedding
+        (directory / "spec.json").write_text(json.dumps({"config": saved}))
+        assert run_status(Run(config)) == "partial"

@@ -30,7 +30,7 @@ import numpy as np
 import tyro
 
 from rlbr.errors import RlbrError
-from rlbr.train.config import TrainConfig, from_dict
+from rlbr.train.config import from_saved, uses_section
 
 ALPHA = 0.05
 GRID = ("env", "bags", "method", "seed")
@@ -108,18 +108,13 @@ def gather(root: Path) -> list[RunRecord]:
     return found
 
 
-def _uses(method: str, section: str) -> bool:
-    """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none)."""
-    return section == "sac" or method == section or method.startswith(section + "-")
-
-
 def _settings(config: dict) -> dict:
     """The run's settings, flattened: fields added to TrainConfig after the run was made count
-    as their defaults, and other methods' config sections are left out."""
+    as config.from_saved says, and other methods' config sections are left out."""
     with contextlib.suppress(RlbrError, TypeError):
-        config = dataclasses.asdict(from_dict(TrainConfig, config))
+        config = dataclasses.asdict(from_saved(config))
     own = {k: v for k, v in config.items() if k not in NOT_SETTINGS
-           and (not isinstance(v, dict) or _uses(config["method"], k))}
+           and (not isinstance(v, dict) or uses_section(config["method"], k))}
     flat, stack = {}, [("", own)]
     while stack:
         prefix, data = stack.pop()

@@ -52,7 +52,8 @@ import tyro
 import yaml
 
 from rlbr.errors import RlbrError
-from rlbr.train.config import PROFILES, TrainConfig, apply_profile, coerce, from_dict
+from rlbr.train.config import (PROFILES, TrainConfig, apply_profile, coerce, from_dict,
+                               saved_fields)
 from rlbr.train.rundir import run_path, write_json
 
 REQUIRED = ("envs", "bags", "methods", "seeds", "steps")
@@ -402,9 +403,9 @@ def run_status(run: Run) -> str:
 
 def _differences(run: Run, saved: dict) -> list[str]:
     """Fields where a saved config differs from the run's (fields it does not record are new
-    since it was written, and do not count)."""
-    ours, theirs = _flat(identity(run.config)), _flat({k: v for k, v in saved.items()
-                                                       if k not in OWN_FIELDS})
+    since it was written, and do not count, unless config.saved_fields knows their old value)."""
+    theirs = {k: v for k, v in saved_fields(saved).items() if k not in OWN_FIELDS}
+    ours, theirs = _flat(identity(run.config)), _flat(theirs)
     return [f"{k}: {ours[k]!r} here, {theirs[k]!r} there"
             for k in ours if k in theirs and ours[k] != theirs[k]]
 

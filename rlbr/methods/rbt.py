@@ -11,7 +11,9 @@ next-state loss), and SAC trains on r̂. Departures from the authors' code, all 
 - tokens are s_t then a_t, and both heads read the two outputs of step t, which have seen
   s_0..s_t and a_0..a_t (see rlbr.methods.transformer);
 - the bidirectional layer scales q·k by 1/sqrt(d), as the paper writes;
-- weight decay skips biases and LayerNorm scales.
+- weight decay skips biases and LayerNorm scales;
+- ours, not in §6: no timestep embedding by default (`time_embedding`; the paper profile has
+  it), as with fixed bags the timestep tells a step's place in its bag.
 
 Window length W: at least `min_window` (several short bags share a window) and at least the
 longest bag the protocol can produce (fixed: L, range and arbitrary: HI). Whole-episode bags
@@ -80,13 +82,14 @@ class RBTConfig:
     layer (ours; [P][C]: none, i.e. 0). It breaks the layer's flat optimum (transformer.py): on
     Hopper data with fixed:100 bags, held-out r after 1000 steps was 0.58, 0.61, 0.89, 0.95 at
     0, 2, 5, 10 (the MLP head of rbt-nobidir: 0.95)."""
-    time_embedding: bool = True
-    """Add the episode-timestep embedding to the tokens ([P][C]: yes). Fixed-length bags start at
-    multiples of their length, so the timestep also tells a step's place in its bag, and a model
-    that reads it can split a bag's reward by place rather than by what happened: on Hopper data
-    with fixed:25 bags held-out r after 20k steps was 0.986 with it and 0.993 without (the linear
-    anchor: 0.991; benchmarks/results/reward-recovery). Kept on by default, as published, until
-    a learning benchmark says otherwise."""
+    time_embedding: bool = False
+    """Add the episode-timestep embedding to the tokens ([P][C]: yes; ours: no). Fixed-length
+    bags start at multiples of their length, so the timestep also tells a step's place in its
+    bag, and a model that reads it can split a bag's reward by place rather than by what
+    happened. On Hopper data without it held-out r was higher at every bag length (fixed:25
+    after 20k steps: 0.993 against 0.986, the linear anchor 0.991; fixed:100 after 40k: 0.990,
+    anchor 0.989), and on walker-walk; returns were level (benchmarks/results: reward-recovery,
+    learning). Runs saved before this field existed had it on (config.from_saved)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     lr: float = 1e-3
@@ -130,7 +133,7 @@ class RBTConfig:
 PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
-    self_bias=0.0,
+    self_bias=0.0, time_embedding=True,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to

@@ -150,3 +150,29 @@ def from_dict(cls, data: dict):
         except RlbrError as e:
             raise RlbrError(f"{key}: {e}") from None
     return cls(**values)
+
+
+
+def uses_section(method: str, section: str) -> bool:
+    """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none)."""
+    return section == "sac" or method == section or method.startswith(section + "-")
+
+
+SAVED_BEFORE_FIELD = {"rbt": {"time_embedding": True}}
+"""Fields whose default changed after runs were saved without them: the value those runs had."""
+
+
+def saved_fields(data: dict) -> dict:
+    """A run's saved config (spec.json) with the fields of SAVED_BEFORE_FIELD it lacks filled in,
+    in the sections its method reads (elsewhere they were never used)."""
+    data = dict(data)
+    for section, fields in SAVED_BEFORE_FIELD.items():
+        if isinstance(data.get(section), dict) and uses_section(data.get("method", ""), section):
+            data[section] = {**fields, **data[section]}
+    return data
+
+
+def from_saved(data: dict) -> TrainConfig:
+    """A TrainConfig from a run's spec.json: fields added since it was written take their
+    defaults, except as saved_fields says."""
+    return from_dict(TrainConfig, saved_fields(data))

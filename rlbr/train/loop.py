@@ -28,7 +28,7 @@ from rlbr.fileio import write_atomic
 from rlbr.methods import make_method
 from rlbr.methods.diagnostics import episode_redistribution
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig, from_dict
+from rlbr.train.config import TrainConfig, from_saved
 from rlbr.train.rundir import CsvLog, run_path, spec_record, write_json
 
 EVAL_COLUMNS = ["env_step", "return_mean", "return_std", "returns"]
@@ -290,5 +290,5 @@ def train(config: TrainConfig) -> dict:
 
 def _resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:
     """A resumed run keeps its saved configuration (only how progress is shown may change)."""
-    restored = from_dict(TrainConfig, saved)
+    restored = from_saved(saved)
     return dataclasses.replace(restored, resume=True, no_progress=config.no_progress)
