@@ -17,11 +17,12 @@ import pytest
 from rlbr.agents.sac import SACConfig
 from rlbr.bench import BenchConfig, train_config
 from rlbr.cli import main
+from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
 from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
-from rlbr.train.config import TrainConfig
-from rlbr.train.loop import train
+from rlbr.train.config import TrainConfig, from_saved
+from rlbr.train.loop import _resumed_config, train
 from rlbr.train.rundir import read_csv, run_path
 
 TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, update_every=50,
@@ -231,10 +232,6 @@ def test_runs_saved_before_a_default_changed_keep_the_value_they_ran_with(tmp_pa
     """rbt.time_embedding's default went from on to off. A spec.json written before the field
     existed resumes and sweeps as the run it was (with the embedding); runs of methods that
     never read the rbt section are unaffected."""
-    from rlbr.experiments.sweep import Run, run_status
-    from rlbr.train.config import from_saved
-    from rlbr.train.loop import _resumed_config
-
     assert not TrainConfig().rbt.time_embedding
     for method, status in (("rbt", "conflict"), ("rbt-none", "conflict"), ("uniform", "partial")):
         config = TrainConfig(method=method, out=str(tmp_path))

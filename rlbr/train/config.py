@@ -152,7 +152,6 @@ def from_dict(cls, data: dict):
     return cls(**values)
 
 
-
 def uses_section(method: str, section: str) -> bool:
     """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none)."""
     return section == "sac" or method == section or method.startswith(section + "-")
