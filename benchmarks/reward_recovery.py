@@ -178,15 +178,14 @@ def main() -> None:
                                                train, steps, args.seed, args.score_every):
                     curve.append({"steps": done, **timed_score(
                         model.predict(test, test.oldest, test.settled), test, start)})
+                    scores = {**curve[-1], "curve": curve[:-1]} if len(curve) > 1 else curve[-1]
                     if done < steps:
                         print(f"  {name} after {done} steps: r = "
                               f"{curve[-1]['recovery_pearson']:.4f} ({curve[-1]['seconds']} s)",
                               flush=True)
                         # A long fit that is stopped still leaves its curve so far.
-                        results["scores"].setdefault(bags, {})[name] = {**curve[-1],
-                                                                        "curve": curve[:-1]}
+                        results["scores"].setdefault(bags, {})[name] = scores
                         args.out.write_text(json.dumps(results, indent=1))
-                scores = {**curve[-1], "curve": curve[:-1]} if len(curve) > 1 else curve[-1]
             results["scores"].setdefault(bags, {})[name] = scores
             print(f"{bags:10s} {name:17s} r = {scores['recovery_pearson']:.4f}  bag-sum error "
                   f"{scores['recovery_bag_error']:.3f}  non-terminal r "
