@@ -30,7 +30,7 @@ import numpy as np
 import tyro
 
 from rlbr.errors import RlbrError
-from rlbr.train.config import from_saved, uses_section
+from rlbr.train.config import TrainConfig, from_dict, saved_fields, uses_section
 
 ALPHA = 0.05
 GRID = ("env", "bags", "method", "seed")
@@ -110,9 +110,11 @@ def gather(root: Path) -> list[RunRecord]:
 
 def _settings(config: dict) -> dict:
     """The run's settings, flattened: fields added to TrainConfig after the run was made count
-    as config.from_saved says, and other methods' config sections are left out."""
+    as their defaults or as config.saved_fields says (the latter also where the config no
+    longer parses), and other methods' config sections are left out."""
+    config = saved_fields(config)
     with contextlib.suppress(RlbrError, TypeError):
-        config = dataclasses.asdict(from_saved(config))
+        config = dataclasses.asdict(from_dict(TrainConfig, config))
     own = {k: v for k, v in config.items() if k not in NOT_SETTINGS
            and (not isinstance(v, dict) or uses_section(config["method"], k))}
     flat, stack = {}, [("", own)]

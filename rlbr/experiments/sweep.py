@@ -404,8 +404,8 @@ def run_status(run: Run) -> str:
 def _differences(run: Run, saved: dict) -> list[str]:
     """Fields where a saved config differs from the run's (fields it does not record are new
     since it was written, and do not count, unless config.saved_fields knows their old value)."""
-    theirs = {k: v for k, v in saved_fields(saved).items() if k not in OWN_FIELDS}
-    ours, theirs = _flat(identity(run.config)), _flat(theirs)
+    ours = _flat(identity(run.config))
+    theirs = _flat({k: v for k, v in saved_fields(saved).items() if k not in OWN_FIELDS})
     return [f"{k}: {ours[k]!r} here, {theirs[k]!r} there"
             for k in ours if k in theirs and ours[k] != theirs[k]]
 
