@@ -139,6 +139,9 @@ def main() -> None:
                         help="also score learned models every N gradient steps (a curve)")
     parser.add_argument("--holdout", type=int, default=5, help="every k-th episode is held out")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--score-train", action="store_true",
+                        help="also score learned models on their training episodes (key "
+                             "'train'), to tell over- from under-fitting")
     parser.add_argument("--rbt", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="RBTConfig fields to change from the defaults, e.g. lr=3e-4")
     parser.add_argument("--out", type=Path, required=True, help="results JSON")
@@ -176,13 +179,19 @@ def main() -> None:
                 curve = []
                 for done, model in train_model(name, dataclasses.replace(config, bags=bags),
                                                train, steps, args.seed, args.score_every):
-                    curve.append({"steps": done, **timed_score(
-                        model.predict(test, test.oldest, test.settled), test, start)})
+                    point = {"steps": done, **timed_score(
+                        model.predict(test, test.oldest, test.settled), test, start)}
+                    if args.score_train:
+                        point["train"] = score(np.asarray(model.predict(
+                            train, train.oldest, train.settled), np.float64), train)
+                    curve.append(point)
                     scores = {**curve[-1], "curve": curve[:-1]} if len(curve) > 1 else curve[-1]
                     if done < steps:
                         print(f"  {name} after {done} steps: r = "
-                              f"{curve[-1]['recovery_pearson']:.4f} ({curve[-1]['seconds']} s)",
-                              flush=True)
+                              f"{point['recovery_pearson']:.4f} ({point['seconds']} s)"
+                              + (f", on training episodes {point['train']['recovery_pearson']:.4f}"
+                                 f" (bag-sum error {point['train']['recovery_bag_error']:.3f})"
+                                 if args.score_train else ""), flush=True)
                         # A long fit that is stopped still leaves its curve so far.
                         results["scores"].setdefault(bags, {})[name] = scores
                         args.out.write_text(json.dumps(results, indent=1))

@@ -63,6 +63,7 @@ class Windows:
     action: np.ndarray  # (B, W, act_dim) float32
     next_obs: np.ndarray  # (B, W, obs_dim) float32
     timestep: np.ndarray  # (B, W) int32 step in the episode
+    segment: np.ndarray  # (B, W) int32 equal within one window's steps (pack_windows: several)
     bag_lo: np.ndarray  # (B, K) int32
     bag_hi: np.ndarray  # (B, K) int32
     bag_reward: np.ndarray  # (B, K) float32
@@ -317,10 +318,75 @@ class ReplayBuffer:
         increase), so partial bags are never targets. A bag longer than `length` could never be
         a target: choose `length` >= the longest bag; drawing one raises ValueError.
         """
+        ids, start, n = self._draw_windows(rng, batch, length)
+        return self._windows(start, n, length, ids, length if max_bags is None else max_bags)
+
+    def pack_windows(self, rng: np.random.Generator, batch: int, length: int) -> Windows:
+        """`batch` rows of `length` steps, each holding sample_windows' windows end to end.
+
+        Windows are drawn as sample_windows draws them and laid next-fit, in draw order, into
+        the rows; `segment` (the window's first position in its row) tells them apart, and the
+        model attends only within a segment, so each window's outputs are those it has alone.
+        Where windows are short (whole-episode bags of episodes much shorter than `length`) a
+        gradient step sees several times as many bags for the same cost. Only the one window
+        that no longer fits the last row is dropped, so the bags still enter uniformly.
+        """
+        rows, offsets, chosen = [], [], []
+        row, fill = 0, 0
+        while row < batch:
+            ids, start, n = self._draw_windows(rng, batch, length)
+            for k, size in enumerate(n.tolist()):
+                if fill + size > length:
+                    row, fill = row + 1, 0
+                    if row == batch:
+                        break
+                rows.append(row)
+                offsets.append(fill)
+                chosen.append((ids[k], start[k], size))
+                fill += size
+        ids, start, n = (np.array(c) for c in zip(*chosen))
+        row, offset = np.array(rows), np.array(offsets)
+        alone = self._windows(start, n, length, ids, length)
+        real_row, real_pos = np.nonzero(alone.mask)
+        target_row, target_pos = row[real_row], offset[real_row] + real_pos
+        # Padding repeats each row's last real position, as in _windows.
+        fill = np.zeros(batch, np.int64)
+        np.maximum.at(fill, target_row, target_pos + 1)
+        source = np.minimum(np.arange(length), fill[:, None] - 1)
+
+        def packed(x, pad_value=None):
+            out = np.zeros((batch, length, *x.shape[2:]), x.dtype)
+            out[target_row, target_pos] = x[real_row, real_pos]
+            if pad_value is None:
+                return np.take_along_axis(out, source.reshape(*source.shape,
+                                                              *[1] * (x.ndim - 2)), axis=1)
+            out[np.arange(length) >= fill[:, None]] = pad_value
+            return out
+
+        segment = np.broadcast_to(offset[:, None], alone.mask.shape).astype(np.int32)
+        bag_piece, bag_slot = np.nonzero(alone.bag_mask)  # row-major: pieces in placement order
+        bag_row = row[bag_piece]
+        first = np.searchsorted(bag_row, np.arange(batch))
+        slot = np.arange(len(bag_row)) - first[bag_row]
+        bag_lo, bag_hi = (np.zeros((batch, length), np.int32) for _ in range(2))
+        bag_reward, bag_mask = np.zeros((batch, length), np.float32), np.zeros((batch, length), bool)
+        bag_lo[bag_row, slot] = alone.bag_lo[bag_piece, bag_slot] + offset[bag_piece]
+        bag_hi[bag_row, slot] = alone.bag_hi[bag_piece, bag_slot] + offset[bag_piece]
+        bag_reward[bag_row, slot] = alone.bag_reward[bag_piece, bag_slot]
+        bag_mask[bag_row, slot] = True
+        return Windows(index=packed(alone.index), mask=packed(alone.mask, False),
+                       obs=packed(alone.obs), action=packed(alone.action),
+                       next_obs=packed(alone.next_obs), timestep=packed(alone.timestep),
+                       segment=packed(segment, length), bag_lo=bag_lo, bag_hi=bag_hi,
+                       bag_reward=bag_reward, bag_mask=bag_mask)
+
+    def _draw_windows(self, rng: np.random.Generator, count: int, length: int):
+        """Ids of `count` uniformly drawn settled live bags, with the start and real length of
+        the window sample_windows lays from each."""
         hi_id = int(self._first_bag(self._bag_end, self._settled))  # bags ending before settled
         if hi_id == self._oldest_bag:
             raise ValueError("no settled bags to sample windows from")
-        ids = rng.integers(self._oldest_bag, hi_id, size=batch)
+        ids = rng.integers(self._oldest_bag, hi_id, size=count)
         row = ids % self.bag_capacity
         start, end = self._bag_start[row], self._bag_end[row]
         too_long = end - start + 1 > length
@@ -332,7 +398,7 @@ class ReplayBuffer:
         clipped = np.minimum(idx, self._settled - 1)
         episode = self.episode[clipped % self.capacity]
         n = ((idx < self._settled) & (episode == episode[:, :1])).sum(axis=1)
-        return self._windows(start, n, length, ids, length if max_bags is None else max_bags)
+        return ids, start, n
 
     def tile_windows(self, lo: int, hi: int, length: int) -> tuple[Windows, np.ndarray]:
         """Non-overlapping windows covering every live settled transition in absolute [lo, hi),
@@ -410,7 +476,7 @@ class ReplayBuffer:
         return Windows(
             index=index, mask=mask, obs=self.obs[row], action=self.action[row],
             next_obs=self.next_obs[row], timestep=self.step[row],
-            bag_lo=np.where(bag_mask, bag_start - start[:, None], 0).astype(np.int32),
+            segment=np.zeros(index.shape, np.int32), bag_lo=np.where(bag_mask, bag_start - start[:, None], 0).astype(np.int32),
             bag_hi=np.where(bag_mask, bag_end - start[:, None], 0).astype(np.int32),
             bag_reward=np.where(bag_mask, self._bag_reward[bag_row], 0).astype(np.float32),
             bag_mask=bag_mask,

@@ -175,6 +175,51 @@ def test_overlapping_bags_and_gap_steps():
     assert not (w.bag_mask & (w.bag_hi >= w.mask.sum(1, keepdims=True))).any()
 
 
+def packed_pieces(w):
+    """(row, positions) of each window packed in `w`, in placement order."""
+    pieces = []
+    for b in range(len(w.index)):
+        for offset in np.unique(w.segment[b][w.mask[b]]):
+            pieces.append((b, np.flatnonzero(w.mask[b] & (w.segment[b] == offset))))
+    return pieces
+
+
+@pytest.mark.parametrize("spec", ["traj", "fixed:4", "arbitrary:3-8:-2..3"])
+def test_packed_windows_are_sampled_windows_laid_end_to_end(spec):
+    """Each segment of a packed row is the window sample_windows draws next (same draws, same
+    order), with its own bags as targets at shifted positions; rows fill next-fit, so the window
+    after each row's last one did not fit."""
+    buf = fill(ReplayBuffer(3000, OBS, ACT), np.random.default_rng(0).integers(3, 30, 60), spec)
+    length, rows = 64, 6
+    w = buf.pack_windows(np.random.default_rng(5), rows, length)
+    rng = np.random.default_rng(5)
+    alone = [buf.sample_windows(rng, rows, length) for _ in range(20)]
+    index = np.concatenate([a.index for a in alone])
+    mask, bag_mask = (np.concatenate([getattr(a, f) for a in alone]) for f in ("mask", "bag_mask"))
+    fields = ("obs", "action", "next_obs", "timestep")
+    pieces = packed_pieces(w)
+    assert len(pieces) > 2 * rows, "short windows should share rows"
+    rows_bags = np.zeros(rows, int)
+    for k, (b, pos) in enumerate(pieces):
+        n = mask[k].sum()
+        np.testing.assert_array_equal(pos, pos[0] + np.arange(n))  # contiguous, whole window
+        np.testing.assert_array_equal(w.index[b, pos], index[k, :n])
+        a, j = alone[k // rows], k % rows
+        for f in fields:
+            np.testing.assert_array_equal(getattr(w, f)[b, pos], getattr(a, f)[j, :n])
+        real = w.bag_mask[b] & (w.bag_lo[b] >= pos[0]) & (w.bag_hi[b] <= pos[-1])
+        np.testing.assert_array_equal(w.bag_lo[b, real] - pos[0], a.bag_lo[j, a.bag_mask[j]])
+        np.testing.assert_array_equal(w.bag_hi[b, real] - pos[0], a.bag_hi[j, a.bag_mask[j]])
+        np.testing.assert_array_equal(w.bag_reward[b, real], a.bag_reward[j, a.bag_mask[j]])
+        rows_bags[b] += bag_mask[k].sum()
+    np.testing.assert_array_equal(w.bag_mask.sum(1), rows_bags)  # no other targets
+    fills = np.array([max(pos[-1] + 1 for b2, pos in pieces if b2 == b) for b in range(rows)])
+    np.testing.assert_array_equal(w.mask, np.arange(length) < fills[:, None])  # a prefix
+    firsts = [k for k in range(1, len(pieces)) if pieces[k][0] != pieces[k - 1][0]]
+    for k in firsts + [len(pieces)]:  # the window after a row's last one did not fit it
+        assert fills[pieces[k - 1][0]] + mask[k].sum() > length
+
+
 def test_add_bag_refuses_bad_bags():
     buf = fill(ReplayBuffer(100, OBS, ACT), [5, 5], "traj")
     with pytest.raises(ValueError, match="crosses"):

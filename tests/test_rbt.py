@@ -66,7 +66,7 @@ def eval_loss(learner, batch):
 
 
 def r_hat(learner, w):
-    return np.asarray(rbt.predict(learner, w.obs, w.action, w.timestep, w.mask))
+    return np.asarray(rbt.predict(learner, w.obs, w.action, w.timestep, w.mask, w.segment))
 
 
 def leaves_equal(a, b):
@@ -132,6 +132,34 @@ def test_padding_is_inert():
                                    rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(eval_loss(learner, rbt.as_batch(noisy))[0],
                                eval_loss(learner, rbt.as_batch(w))[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("cls", [RBT, RBTNoBidir])
+def test_packed_windows_give_each_window_its_own_outputs_and_loss(cls):
+    """Whole episodes of 3..12 steps packed into 40-step rows (pack_windows): each window's r̂ is
+    the one it gets alone (no attention across windows, causal or bidirectional, with the
+    timestep embedding on), and the loss is the mean over all their bags."""
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 0, 1)
+    for k, length in enumerate(np.random.default_rng(0).integers(3, 13, 80)):
+        fill(buf, 1, int(length), "traj", seed=k)
+    learner = make(cls, bags="traj", config=dataclasses.replace(TINY, time_embedding=True)).learner
+    rows, length = 4, 40
+    packed = buf.pack_windows(np.random.default_rng(3), rows, length)
+    alone = buf.sample_windows(np.random.default_rng(3), rows * length, length)
+    r_packed, r_alone = r_hat(learner, packed), r_hat(learner, alone)
+    errors, k = [], 0
+    for b in range(rows):
+        for offset in np.unique(packed.segment[b][packed.mask[b]]):
+            n = alone.mask[k].sum()
+            np.testing.assert_allclose(r_packed[b, offset:offset + n], r_alone[k, :n],
+                                       rtol=1e-5, atol=1e-6)
+            errors.append((r_alone[k, :n].sum() - alone.bag_reward[k, 0]) ** 2)
+            k += 1
+    assert k > 2 * rows, "short windows should share rows"
+    _, aux = eval_loss(learner, rbt.as_batch(packed))
+    np.testing.assert_allclose(aux["rbt_bag_loss"], np.mean(errors), rtol=1e-4)
+    method = make(cls, bags="traj", config=dataclasses.replace(TINY, pack=True, train_steps=5))
+    assert np.isfinite(method.fit(buf, np.random.default_rng(0), 5)["rbt_loss"])
 
 
 def test_micro_batches_add_up_to_the_whole_batch_gradient():
@@ -224,10 +252,10 @@ def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkey
     buf = copy.deepcopy(buf)
     fill(buf, 200, 20, seed=3)  # wraps the ring: oldest > 0
     assert buf.oldest > 0
-    written, calls = [], []
+    written, calls = [], []  # calls: the mask of each predict call
     write, predict = buf.write_rewards, rbt.predict
     monkeypatch.setattr(buf, "write_rewards", lambda idx, v: (written.append(idx), write(idx, v)))
-    monkeypatch.setattr(rbt, "predict", lambda *a: (calls.append(a[-1]), predict(*a))[1])
+    monkeypatch.setattr(rbt, "predict", lambda *a: (calls.append(a[4]), predict(*a))[1])
     n = rbt.relabel(method.learner, buf, buf.oldest, buf.settled, W, batch=8)
     windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
     idx = np.concatenate(written)

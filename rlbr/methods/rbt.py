@@ -103,9 +103,16 @@ class RBTConfig:
     """Length of a cosine decay to `end_lr` counted from step 0 (then constant); None keeps the
     peak after warm-up, as the model must keep up with new data."""
     end_lr: float = 1e-5
+    pack: bool = False
+    """Lay training windows end to end, several to a row of W steps (ours;
+    rlbr.buffer.pack_windows), so that short windows do not leave most of a row as padding. On
+    Hopper data with whole-episode bags (W = 600, median episode 78 steps) rows were 12% real
+    alone and 91% packed: 2 packed rows held the 15 bags of 16 rows alone, at 176 ms per step
+    against 1655."""
     batch_size: int = 16
-    """Windows per gradient step ([P][C]: 64). A step's cost is linear in it (on this CPU, fixed:100
-    windows: 92 ms at 16, 195 ms at 32); 16 keeps the whole loop within 1.5x of `uniform`."""
+    """Windows per gradient step, or rows of packed windows with `pack` ([P][C]: 64). A step's cost
+    is linear in it (on this CPU, fixed:100 windows: 92 ms at 16, 195 ms at 32); 16 keeps the
+    whole loop within 1.5x of `uniform`."""
     min_window: int = 100
     """Shortest window, in steps, and the unit W grows by for whole-episode bags ([C]: train 500,
     relabel 100)."""
@@ -142,7 +149,7 @@ trajectory" and "10,000 total gradient steps" agree when an iteration is one gra
 trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
 1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C]."""
 
-BATCH_FIELDS = ("obs", "action", "next_obs", "timestep", "mask", "bag_lo", "bag_hi",
+BATCH_FIELDS = ("obs", "action", "next_obs", "timestep", "mask", "segment", "bag_lo", "bag_hi",
                 "bag_reward", "bag_mask")
 TRAIN_METRICS = ("rbt_loss", "rbt_bag_loss", "rbt_state_loss", "rbt_lr")
 RECOVERY_METRICS = ("recovery_pearson", "recovery_pearson_uniform", "recovery_bag_error")
@@ -224,7 +231,7 @@ def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, determinis
     larger batch; by default the batch's own."""
     reward, next_obs = learner.model.apply(
         params, learner.normalize(batch["obs"]), batch["action"], batch["timestep"], batch["mask"],
-        deterministic=deterministic, rngs={"dropout": key})
+        batch["segment"], deterministic=deterministic, rngs={"dropout": key})
     bags, steps = real_counts(batch) if counts is None else counts
     errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
                         - batch["bag_reward"])
@@ -281,9 +288,10 @@ def update(learner: RBTLearner, batches: dict) -> tuple[RBTLearner, dict]:
 
 
 @jax.jit
-def predict(learner: RBTLearner, obs, action, timestep, mask) -> jax.Array:
+def predict(learner: RBTLearner, obs, action, timestep, mask, segment=None) -> jax.Array:
     """r̂ (B, W) of windows, dropout off."""
-    return learner.model.apply(learner.params, learner.normalize(obs), action, timestep, mask)[0]
+    return learner.model.apply(learner.params, learner.normalize(obs), action, timestep, mask,
+                               segment)[0]
 
 
 # --------------------------------------------------------------------- numpy side: windows in, rewards out
@@ -299,8 +307,8 @@ def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> n
         size = min(batch, max(8, 1 << (m - 1).bit_length()))
         part = slice(start, start + m)
         pad = lambda x: np.concatenate([x, np.zeros((size - m, *x.shape[1:]), x.dtype)])
-        out[part] = np.asarray(predict(learner, pad(windows.obs[part]), pad(windows.action[part]),
-                                       pad(windows.timestep[part]), pad(windows.mask[part])))[:m]
+        fields = (windows.obs, windows.action, windows.timestep, windows.mask, windows.segment)
+        out[part] = np.asarray(predict(learner, *(pad(x[part]) for x in fields)))[:m]
     return out
 
 
@@ -428,7 +436,8 @@ class RBT(Uniform):
                                                 obs_scale=jnp.asarray(np.maximum(obs.std(0), 1e-2)))
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
-            windows = buffer.sample_windows(rng, n * c.batch_size, self.window)
+            draw = buffer.pack_windows if c.pack else buffer.sample_windows
+            windows = draw(rng, n * c.batch_size, self.window)
             self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n

@@ -20,7 +20,9 @@ synthetic bags of 20 that fill their windows, within-bag r was 0.91 with it and 
 
 Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention alone keeps it
 away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
-needs it anyway. Real outputs therefore never depend on what the padded positions hold.
+needs it anyway. Real outputs therefore never depend on what the padded positions hold. The
+segment mask does the same between windows packed into one row: the model has no positional
+input but the timestep, so a window's outputs are the same packed or alone.
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ class Block(nn.Module):
 class RewardBagTransformer(nn.Module):
     """Per-step rewards r̂ (B, W) and next-state predictions ŝ (B, W, obs_dim) (None without the
     state head) for windows of obs (B, W, obs_dim), action (B, W, act_dim), episode timestep
-    (B, W) and real-step mask (B, W).
+    (B, W), real-step mask (B, W) and optional segment ids (B, W): steps attend only to real
+    steps of their own segment (several windows packed in one row, rlbr.buffer.pack_windows).
 
     bidirectional: r̂_t = Σ_l softmax_l(q_t·k_l / sqrt(d)) v_l over the real steps of the window
     (the paper's layer and scale); otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).
@@ -79,8 +82,11 @@ class RewardBagTransformer(nn.Module):
     """Add the episode-timestep embedding to every token; without it every step reads row 0."""
 
     @nn.compact
-    def __call__(self, obs, action, timestep, mask, deterministic: bool = True):
+    def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True):
         batch, length = mask.shape
+        if segment is None:
+            segment = jnp.zeros(mask.shape, jnp.int32)
+        same = (segment[:, :, None] == segment[:, None, :]) & mask[:, None, :]  # (B, query, key)
         d = self.width
         time = nn.Embed(self.max_timestep + 1, d, name="timestep_embed")(
             jnp.clip(timestep, 0, self.max_timestep) * self.time_embedding)
@@ -88,9 +94,9 @@ class RewardBagTransformer(nn.Module):
         a = nn.Dense(d, name="action_embed")(action) + time
         x = jnp.stack([s, a], axis=2).reshape(batch, 2 * length, d)  # s_0, a_0, s_1, a_1, ...
         x = nn.Dropout(self.dropout, deterministic=deterministic)(nn.LayerNorm()(x))
-        token_mask = jnp.repeat(mask, 2, axis=1)
         causal = jnp.tril(jnp.ones((2 * length, 2 * length), bool))
-        attn_mask = causal[None, None] & token_mask[:, None, None, :]
+        token_same = jnp.repeat(jnp.repeat(same, 2, axis=1), 2, axis=2)
+        attn_mask = (causal[None] & token_same)[:, None]
         for _ in range(self.layers):
             x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
         h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)  # [out(s_t); out(a_t)]
@@ -101,7 +107,7 @@ class RewardBagTransformer(nn.Module):
             logits = jnp.einsum("bqd,bkd->bqk", q, k) / temperature
             bias = self.param("self_bias", nn.initializers.constant(self.self_bias), ())
             logits = logits + bias * jnp.eye(length)
-            logits = jnp.where(mask[:, None, :], logits, BIG_NEG)
+            logits = jnp.where(same, logits, BIG_NEG)
             reward = jnp.einsum("bqk,bk->bq", jax.nn.softmax(logits, axis=-1), v[..., 0])
         else:
             hidden = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(h))
