@@ -113,6 +113,33 @@ def test_loss_uses_whole_bags_and_never_step_rewards():
     assert eval_loss(learner, rbt.as_batch(again))[0] == loss
 
 
+def test_length_weighted_loss_is_the_least_squares_weighting():
+    """With `length_weighted` each bag's squared error counts (mean length) / |B|: a reference
+    computed bag by bag matches, and bags of one length give the unweighted loss."""
+    spec = "range:2-9"
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
+    config = dataclasses.replace(TINY, length_weighted=True)
+    weighted, plain = make(bags=spec, config=config).learner, make(bags=spec).learner
+    w = buf.sample_windows(np.random.default_rng(1), 8, W)
+    r = r_hat(plain, w)
+    errors, lengths = [], []
+    for b in range(len(w.index)):
+        for lo, hi, reward in zip(w.bag_lo[b][w.bag_mask[b]], w.bag_hi[b][w.bag_mask[b]],
+                                  w.bag_reward[b][w.bag_mask[b]]):
+            errors.append((r[b, lo:hi + 1].sum() - reward) ** 2)
+            lengths.append(hi - lo + 1)
+    errors, lengths = np.array(errors), np.array(lengths)
+    assert len(set(lengths)) > 3, "bags of many lengths, or this test proves little"
+    expected = np.mean(errors * lengths.mean() / lengths)
+    np.testing.assert_allclose(eval_loss(weighted, rbt.as_batch(w))[1]["rbt_bag_loss"], expected,
+                               rtol=1e-5)
+    assert not np.isclose(expected, errors.mean(), rtol=1e-2)
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 20, "fixed:5")
+    w = buf.sample_windows(np.random.default_rng(1), 8, W)
+    np.testing.assert_allclose(eval_loss(weighted, rbt.as_batch(w))[0],
+                               eval_loss(plain, rbt.as_batch(w))[0], rtol=1e-6)
+
+
 def test_padding_is_inert():
     """Windows of 13-step episodes in 20-step windows: whatever the padded positions hold, the
     real positions' r̂ and the loss do not change."""
@@ -162,15 +189,18 @@ def test_packed_windows_give_each_window_its_own_outputs_and_loss(cls):
     assert np.isfinite(method.fit(buf, np.random.default_rng(0), 5)["rbt_loss"])
 
 
-def test_micro_batches_add_up_to_the_whole_batch_gradient():
+@pytest.mark.parametrize("length_weighted", [False, True])
+def test_micro_batches_add_up_to_the_whole_batch_gradient(length_weighted):
     """Slicing a step's windows into micro-batches (the paper profile on a small host) gives the
     whole batch's loss and gradient, bags and real steps counted over the whole batch; windows
-    of 13-step episodes make the slices' counts differ."""
+    of 13-step episodes make the slices' counts (and bag lengths: 5, 5, 3) differ."""
     buf = fill(ReplayBuffer(1000, OBS, ACT), 10, 13)
     batch = rbt.as_batch(buf.sample_windows(np.random.default_rng(0), 8, W))
     per_slice = [batch[k].reshape(4, -1).sum(1) for k in ("mask", "bag_mask")]
     assert all(len(set(n)) > 1 for n in per_slice), "slices with equal counts prove less"
-    whole, sliced = (make(config=dataclasses.replace(TINY, micro_batches=n)).learner for n in (1, 4))
+    whole, sliced = (make(config=dataclasses.replace(TINY, micro_batches=n,
+                                                     length_weighted=length_weighted)).learner
+                     for n in (1, 4))
     g_whole, aux_whole = jax.jit(rbt.gradients)(whole, batch, whole.key)
     g_sliced, aux_sliced = jax.jit(rbt.gradients)(sliced, batch, whole.key)
     for k in ("rbt_loss", "rbt_bag_loss", "rbt_state_loss"):

@@ -92,6 +92,11 @@ class RBTConfig:
     learning). Runs saved before this field existed had it on (config.from_saved)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
+    length_weighted: bool = False
+    """Weight each bag's squared error by (mean bag length in the batch) / (its length) (ours;
+    [P][C]: unweighted). Errors of independent steps add up, so a bag sum's error variance grows
+    with its length and these are the least-squares weights; bags of one length keep weight 1.
+    It matters where lengths differ widely (whole episodes; fixed bags cut by episode ends)."""
     lr: float = 1e-3
     """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Ours: on Hopper data
     held-out r after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
@@ -225,16 +230,19 @@ def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -
 
 
 def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False,
-            counts: tuple[jax.Array, jax.Array] | None = None):
-    """Mean over real bags of (Σ_B r̂ - R(B))², plus beta x the next-state MSE over real steps.
-    `counts` (real bags, real steps) are the means' denominators when `batch` is one slice of a
-    larger batch; by default the batch's own."""
+            counts: tuple[jax.Array, jax.Array, jax.Array] | None = None):
+    """Mean over real bags of (Σ_B r̂ - R(B))² (each weighted by mean length / |B| with
+    `length_weighted`), plus beta x the next-state MSE over real steps. `counts` (real bags, real
+    steps, steps in real bags) are the denominators when `batch` is one slice of a larger batch;
+    by default the batch's own."""
     reward, next_obs = learner.model.apply(
         params, learner.normalize(batch["obs"]), batch["action"], batch["timestep"], batch["mask"],
         batch["segment"], deterministic=deterministic, rngs={"dropout": key})
-    bags, steps = real_counts(batch) if counts is None else counts
+    bags, steps, bag_steps = real_counts(batch) if counts is None else counts
     errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
                         - batch["bag_reward"])
+    if learner.config.length_weighted:
+        errors = errors * (bag_steps / bags) / (batch["bag_hi"] - batch["bag_lo"] + 1)
     bag_loss = jnp.where(batch["bag_mask"], errors, 0.0).sum() / bags
     state_loss = jnp.zeros(())
     if next_obs is not None:
@@ -244,8 +252,11 @@ def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, determinis
     return loss, {"rbt_loss": loss, "rbt_bag_loss": bag_loss, "rbt_state_loss": state_loss}
 
 
-def real_counts(batch: dict) -> tuple[jax.Array, jax.Array]:
-    return jnp.maximum(batch["bag_mask"].sum(), 1), jnp.maximum(batch["mask"].sum(), 1)
+def real_counts(batch: dict) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Real bags, real steps, and the steps of the real bags (each bag's length summed)."""
+    length = jnp.where(batch["bag_mask"], batch["bag_hi"] - batch["bag_lo"] + 1, 0)
+    return (jnp.maximum(batch["bag_mask"].sum(), 1), jnp.maximum(batch["mask"].sum(), 1),
+            jnp.maximum(length.sum(), 1))
 
 
 def gradients(learner: RBTLearner, batch: dict, key: jax.Array) -> tuple[Any, dict]:
