@@ -96,7 +96,9 @@ class RBTConfig:
     """Weight each bag's squared error by (mean bag length in the batch) / (its length) (ours;
     [P][C]: unweighted). Errors of independent steps add up, so a bag sum's error variance grows
     with its length and these are the least-squares weights; bags of one length keep weight 1.
-    It matters where lengths differ widely (whole episodes; fixed bags cut by episode ends)."""
+    On Hopper data with whole-episode bags (7..509 steps) held-out r after 2000 and 4000 steps
+    was 0.930 and 0.942 against 0.867 and 0.913 unweighted; with fixed:100 bags it was level
+    (0.963 both after 8000 steps; 0.974 against 0.976 after 16000)."""
     lr: float = 1e-3
     """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Ours: on Hopper data
     held-out r after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
