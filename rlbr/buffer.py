@@ -350,9 +350,9 @@ class ReplayBuffer:
         real_row, real_pos = np.nonzero(alone.mask)
         target_row, target_pos = row[real_row], offset[real_row] + real_pos
         # Padding repeats each row's last real position, as in _windows.
-        fill = np.zeros(batch, np.int64)
-        np.maximum.at(fill, target_row, target_pos + 1)
-        source = np.minimum(np.arange(length), fill[:, None] - 1)
+        used = np.zeros(batch, np.int64)  # real steps per row
+        np.maximum.at(used, target_row, target_pos + 1)
+        source = np.minimum(np.arange(length), used[:, None] - 1)
 
         def packed(x, pad_value=None):
             out = np.zeros((batch, length, *x.shape[2:]), x.dtype)
@@ -360,7 +360,7 @@ class ReplayBuffer:
             if pad_value is None:
                 return np.take_along_axis(out, source.reshape(*source.shape,
                                                               *[1] * (x.ndim - 2)), axis=1)
-            out[np.arange(length) >= fill[:, None]] = pad_value
+            out[np.arange(length) >= used[:, None]] = pad_value
             return out
 
         segment = np.broadcast_to(offset[:, None], alone.mask.shape).astype(np.int32)
