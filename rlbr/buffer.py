@@ -354,14 +354,11 @@ class ReplayBuffer:
         np.maximum.at(used, target_row, target_pos + 1)
         source = np.minimum(np.arange(length), used[:, None] - 1)
 
-        def packed(x, pad_value=None):
+        def packed(x):
             out = np.zeros((batch, length, *x.shape[2:]), x.dtype)
             out[target_row, target_pos] = x[real_row, real_pos]
-            if pad_value is None:
-                return np.take_along_axis(out, source.reshape(*source.shape,
-                                                              *[1] * (x.ndim - 2)), axis=1)
-            out[np.arange(length) >= used[:, None]] = pad_value
-            return out
+            return np.take_along_axis(out, source.reshape(*source.shape, *[1] * (x.ndim - 2)),
+                                      axis=1)
 
         segment = np.broadcast_to(offset[:, None], alone.mask.shape).astype(np.int32)
         bag_piece, bag_slot = np.nonzero(alone.bag_mask)  # row-major: pieces in placement order
@@ -374,10 +371,10 @@ class ReplayBuffer:
         bag_hi[bag_row, slot] = alone.bag_hi[bag_piece, bag_slot] + offset[bag_piece]
         bag_reward[bag_row, slot] = alone.bag_reward[bag_piece, bag_slot]
         bag_mask[bag_row, slot] = True
-        return Windows(index=packed(alone.index), mask=packed(alone.mask, False),
+        return Windows(index=packed(alone.index), mask=np.arange(length) < used[:, None],
                        obs=packed(alone.obs), action=packed(alone.action),
                        next_obs=packed(alone.next_obs), timestep=packed(alone.timestep),
-                       segment=packed(segment, length), bag_lo=bag_lo, bag_hi=bag_hi,
+                       segment=packed(segment), bag_lo=bag_lo, bag_hi=bag_hi,
                        bag_reward=bag_reward, bag_mask=bag_mask)
 
     def _draw_windows(self, rng: np.random.Generator, count: int, length: int):
@@ -476,7 +473,8 @@ class ReplayBuffer:
         return Windows(
             index=index, mask=mask, obs=self.obs[row], action=self.action[row],
             next_obs=self.next_obs[row], timestep=self.step[row],
-            segment=np.zeros(index.shape, np.int32), bag_lo=np.where(bag_mask, bag_start - start[:, None], 0).astype(np.int32),
+            segment=np.zeros(index.shape, np.int32),
+            bag_lo=np.where(bag_mask, bag_start - start[:, None], 0).astype(np.int32),
             bag_hi=np.where(bag_mask, bag_end - start[:, None], 0).astype(np.int32),
             bag_reward=np.where(bag_mask, self._bag_reward[bag_row], 0).astype(np.float32),
             bag_mask=bag_mask,

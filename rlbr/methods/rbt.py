@@ -301,7 +301,7 @@ def update(learner: RBTLearner, batches: dict) -> tuple[RBTLearner, dict]:
 
 
 @jax.jit
-def predict(learner: RBTLearner, obs, action, timestep, mask, segment=None) -> jax.Array:
+def predict(learner: RBTLearner, obs, action, timestep, mask, segment) -> jax.Array:
     """r̂ (B, W) of windows, dropout off."""
     return learner.model.apply(learner.params, learner.normalize(obs), action, timestep, mask,
                                segment)[0]
