@@ -140,6 +140,32 @@ def test_length_weighted_loss_is_the_least_squares_weighting():
                                eval_loss(plain, rbt.as_batch(w))[0], rtol=1e-6)
 
 
+@pytest.mark.parametrize("cls,length_weighted", [(RBT, False), (RBT, True), (RBTNoBidir, False)])
+def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted):
+    """solve_readout leaves the bag loss, taken over the same bags, with no gradient along r̂'s
+    last affine map and lower than before; the rest of the network is untouched. (The default
+    tiny ridge is needed: LayerNorm outputs sum to a constant, so without it the normal matrix
+    is singular and float32 r̂ of the huge solution missed the minimum.)"""
+    spec = "range:2-9"
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
+    config = dataclasses.replace(TINY, length_weighted=length_weighted)
+    learner = make(cls, bags=spec, config=config).learner
+    windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
+    solved = rbt.solve_readout(learner, windows, batch=8)
+    batch = rbt.as_batch(windows)
+    bag_loss = lambda params, l: rbt.loss_fn(params, l, batch, l.key, True)[1]["rbt_bag_loss"]
+    before, after = bag_loss(learner.params, learner), bag_loss(solved.params, solved)
+    assert after < 0.5 * before
+    name, column = ("reward_qkv", -1) if cls.bidirectional else ("reward_out", 0)
+    grad = jax.grad(bag_loss)(solved.params, solved)["params"][name]
+    scale = float(jnp.abs(jax.grad(bag_loss)(learner.params, learner)["params"][name]
+                          ["kernel"][:, column]).max())
+    assert float(jnp.abs(grad["kernel"][:, column]).max()) < 1e-3 * scale
+    assert abs(float(grad["bias"][column])) < 1e-3 * scale
+    changed = jax.tree.map(lambda a, b: bool(np.any(a != b)), learner.params, solved.params)
+    assert sum(jax.tree.leaves(changed)) == 2  # the readout's kernel and bias only
+
+
 def test_padding_is_inert():
     """Windows of 13-step episodes in 20-step windows: whatever the padded positions hold, the
     real positions' r̂ and the loss do not change."""

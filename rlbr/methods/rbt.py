@@ -52,7 +52,7 @@ from rlbr.buffer import ReplayBuffer, Windows
 from rlbr.errors import RlbrError
 from rlbr.methods.diagnostics import pearson, recovery
 from rlbr.methods.simple import Uniform
-from rlbr.methods.transformer import RewardBagTransformer
+from rlbr.methods.transformer import RewardBagTransformer, with_readout
 
 INIT_STREAM = 5
 """Folded into the run seed for the model's initial key, apart from the agent's key."""
@@ -99,6 +99,15 @@ class RBTConfig:
     On Hopper data with whole-episode bags (7..509 steps) held-out r after 2000 and 4000 steps
     was 0.930 and 0.942 against 0.867 and 0.913 unweighted; with fixed:100 bags it was level
     (0.963 both after 8000 steps; 0.974 against 0.976 after 16000)."""
+    least_squares_readout: bool = False
+    """After each fit's gradient steps, set r̂'s last affine map (the value column of the
+    bidirectional layer; rbt-nobidir: the MLP head's output layer) to the exact minimum of the
+    bag loss over every live settled bag, given the rest of the network (ours; [P][C]: no). That
+    loss is quadratic in the map, a weighted least squares on the bags' summed readout inputs;
+    gradient steps approach it slowly when bags are long, as sums over hundreds of steps are
+    nearly collinear."""
+    readout_ridge: float = 1e-6
+    """Ridge of that least squares, relative to the mean diagonal of its normal matrix."""
     lr: float = 1e-3
     """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Ours: on Hopper data
     held-out r after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
@@ -224,10 +233,14 @@ class RBTLearner(struct.PyTreeNode):
         return optax.adamw(self.schedule, weight_decay=self.config.weight_decay, mask=decay)
 
 
-def bag_sums(reward: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
-    """Σ r̂ over window positions lo..hi (inclusive), (B, W) x (B, K) -> (B, K), from one
-    masked cumulative sum: cs[hi + 1] - cs[lo]."""
-    cs = jnp.pad(jnp.cumsum(jnp.where(mask, reward, 0.0), axis=1), ((0, 0), (1, 0)))
+def bag_sums(values: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
+    """Σ values over window positions lo..hi (inclusive), (B, W, ...) x (B, K) -> (B, K, ...),
+    from one masked cumulative sum: cs[hi + 1] - cs[lo]."""
+    trailing = (1,) * (values.ndim - 2)
+    mask, lo, hi = mask.reshape(*mask.shape, *trailing), lo.reshape(*lo.shape, *trailing), \
+        hi.reshape(*hi.shape, *trailing)
+    cs = jnp.cumsum(jnp.where(mask, values, 0.0), axis=1)
+    cs = jnp.pad(cs, ((0, 0), (1, 0)) + ((0, 0),) * len(trailing))
     return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
 
 
@@ -310,19 +323,59 @@ def predict(learner: RBTLearner, obs, action, timestep, mask, segment) -> jax.Ar
 # --------------------------------------------------------------------- numpy side: windows in, rewards out
 
 
-def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> np.ndarray:
-    """r̂ (B, W) of any number of windows, one forward pass per window, `batch` windows per call.
-    The last call is padded with empty windows to a power of two (>= 8) to bound compilations."""
+def _window_chunks(windows: Windows, batch: int):
+    """(slice, padded fields) for `batch` windows at a time; the last chunk is padded with empty
+    windows to a power of two (>= 8) to bound compilations."""
     n = len(windows.index)
-    out = np.zeros(windows.mask.shape, np.float32)
     for start in range(0, n, batch):
         m = min(batch, n - start)
         size = min(batch, max(8, 1 << (m - 1).bit_length()))
         part = slice(start, start + m)
         pad = lambda x: np.concatenate([x, np.zeros((size - m, *x.shape[1:]), x.dtype)])
-        fields = (windows.obs, windows.action, windows.timestep, windows.mask, windows.segment)
-        out[part] = np.asarray(predict(learner, *(pad(x[part]) for x in fields)))[:m]
+        yield part, {f: pad(getattr(windows, f)[part]) for f in BATCH_FIELDS}
+
+
+def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> np.ndarray:
+    """r̂ (B, W) of any number of windows, one forward pass per window, `batch` windows per
+    call."""
+    out = np.zeros(windows.mask.shape, np.float32)
+    for part, b in _window_chunks(windows, batch):
+        fields = (b["obs"], b["action"], b["timestep"], b["mask"], b["segment"])
+        out[part] = np.asarray(predict(learner, *fields))[:part.stop - part.start]
     return out
+
+
+@jax.jit
+def readout_sums(learner: RBTLearner, batch: dict) -> jax.Array:
+    """Each candidate bag's Σ_B [x_t, 1] (B, K, F + 1), x_t the readout inputs: Σ_B r̂ is this
+    times [w, b]."""
+    _, _, x = learner.model.apply(learner.params, learner.normalize(batch["obs"]),
+                                  batch["action"], batch["timestep"], batch["mask"],
+                                  batch["segment"], readout_input=True)
+    x = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
+    return bag_sums(x, batch["mask"], batch["bag_lo"], batch["bag_hi"])
+
+
+def solve_readout(learner: RBTLearner, windows: Windows, batch: int = 64) -> RBTLearner:
+    """The learner with r̂'s last affine map set to the ridge least-squares minimum of its bag
+    loss over the target bags of `windows` (RBTConfig.least_squares_readout)."""
+    c = learner.config
+    rows, targets, lengths = [], [], []
+    for part, b in _window_chunks(windows, batch):
+        m = part.stop - part.start
+        real = b["bag_mask"][:m]
+        rows.append(np.asarray(readout_sums(learner, b), np.float64)[:m][real])
+        targets.append(b["bag_reward"][:m][real])
+        lengths.append((b["bag_hi"] - b["bag_lo"] + 1)[:m][real])
+    phi, target = np.concatenate(rows), np.concatenate(targets).astype(np.float64)
+    weight = (1.0 / np.concatenate(lengths) if c.length_weighted else np.ones(len(phi)))
+    gram = (phi * weight[:, None]).T @ phi
+    gram += c.readout_ridge * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
+    solution = np.linalg.solve(gram, (phi * weight[:, None]).T @ target)
+    params = with_readout(learner.params, learner.model.bidirectional,
+                          jnp.asarray(solution[:-1], jnp.float32),
+                          jnp.asarray(solution[-1], jnp.float32))
+    return learner.replace(params=params)
 
 
 def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
@@ -454,6 +507,9 @@ class RBT(Uniform):
             self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
+        if c.least_squares_readout:
+            windows, _ = buffer.tile_windows(buffer.oldest, buffer.settled, self.window)
+            self.learner = solve_readout(self.learner, windows, c.relabel_batch)
         return {k: v / steps for k, v in sums.items()}
 
     def _relabel(self, buffer: ReplayBuffer, lo: int, hi: int) -> None:

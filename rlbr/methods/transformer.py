@@ -82,7 +82,10 @@ class RewardBagTransformer(nn.Module):
     """Add the episode-timestep embedding to every token; without it every step reads row 0."""
 
     @nn.compact
-    def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True):
+    def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
+                 readout_input: bool = False):
+        """(r̂, ŝ), or (r̂, ŝ, x) with `readout_input`: x (B, W, F) are the inputs of the
+        reward's last affine map, r̂_t = x_t·w + b (see `readout`)."""
         batch, length = mask.shape
         if segment is None:
             segment = jnp.zeros(mask.shape, jnp.int32)
@@ -108,9 +111,22 @@ class RewardBagTransformer(nn.Module):
             bias = self.param("self_bias", nn.initializers.constant(self.self_bias), ())
             logits = logits + bias * jnp.eye(length)
             logits = jnp.where(same, logits, BIG_NEG)
-            reward = jnp.einsum("bqk,bk->bq", jax.nn.softmax(logits, axis=-1), v[..., 0])
+            attention = jax.nn.softmax(logits, axis=-1)
+            reward = jnp.einsum("bqk,bk->bq", attention, v[..., 0])
+            # Σ_l α_tl (h_l·w + b) = (Σ_l α_tl h_l)·w + b, as the attention weights sum to 1.
+            features = jnp.einsum("bqk,bkf->bqf", attention, h) if readout_input else None
         else:
-            hidden = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(h))
-            reward = nn.Dense(1, name="reward_out")(hidden)[..., 0]
+            features = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(h))
+            reward = nn.Dense(1, name="reward_out")(features)[..., 0]
         next_obs = nn.Dense(self.obs_dim, name="state_head")(h) if self.state_head else None
-        return reward, next_obs
+        return (reward, next_obs, features) if readout_input else (reward, next_obs)
+
+
+def with_readout(params: dict, bidirectional: bool, weight: jax.Array, bias: jax.Array) -> dict:
+    """`params` with r̂'s last affine map set to x·weight + bias: the value column of the
+    bidirectional layer's q/k/v projection, or the MLP head's output layer."""
+    name, column = ("reward_qkv", -1) if bidirectional else ("reward_out", 0)
+    layer = params["params"][name]
+    layer = {"kernel": layer["kernel"].at[:, column].set(weight),
+             "bias": layer["bias"].at[column].set(bias)}
+    return {**params, "params": {**params["params"], name: layer}}
