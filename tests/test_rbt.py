@@ -66,7 +66,7 @@ def eval_loss(learner, batch):
 
 
 def r_hat(learner, w):
-    return np.asarray(rbt.predict(learner, w.obs, w.action, w.timestep, w.mask, w.segment))
+    return np.asarray(rbt.predict(learner, rbt.as_batch(w)))
 
 
 def leaves_equal(a, b):
@@ -311,7 +311,7 @@ def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkey
     written, calls = [], []  # calls: the mask of each predict call
     write, predict = buf.write_rewards, rbt.predict
     monkeypatch.setattr(buf, "write_rewards", lambda idx, v: (written.append(idx), write(idx, v)))
-    monkeypatch.setattr(rbt, "predict", lambda *a: (calls.append(a[4]), predict(*a))[1])
+    monkeypatch.setattr(rbt, "predict", lambda *a: (calls.append(a[1]["mask"]), predict(*a))[1])
     n = rbt.relabel(method.learner, buf, buf.oldest, buf.settled, W, batch=8)
     windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
     idx = np.concatenate(written)

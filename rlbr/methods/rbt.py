@@ -90,6 +90,11 @@ class RBTConfig:
     after 20k steps: 0.993 against 0.986, the linear anchor 0.991; fixed:100 after 40k: 0.990,
     anchor 0.989), and on walker-walk; returns were level (benchmarks/results: reward-recovery,
     learning). Runs saved before this field existed had it on (config.from_saved)."""
+    next_state_input: bool = False
+    """The reward head also reads s_{t+1} (ours; [P][C]: no): r̂(s_t, a_t, s_{t+1}) in the
+    context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are functions of the step's
+    motion, e.g. Hopper's forward velocity (x_{t+1} - x_t) / dt, which the causal outputs of step
+    t can only predict through learned dynamics."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
@@ -206,10 +211,12 @@ class RBTLearner(struct.PyTreeNode):
             mlp_ratio=config.mlp_ratio, dropout=config.dropout,
             max_timestep=config.max_episode_steps, bidirectional=bidirectional,
             state_head=state_head, reward_temperature=config.reward_temperature,
-            self_bias=config.self_bias, time_embedding=config.time_embedding)
+            self_bias=config.self_bias, time_embedding=config.time_embedding,
+            next_state_input=config.next_state_input)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
-                            jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool))
+                            jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool),
+                            next_obs=jnp.zeros((1, 1, obs_dim)))
         learner = cls(params=params, opt_state=None, key=key, step=jnp.zeros((), jnp.int32),
                       obs_shift=jnp.zeros(obs_dim), obs_scale=jnp.ones(obs_dim), model=model,
                       config=config)
@@ -244,15 +251,21 @@ def bag_sums(values: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -
     return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
 
 
+def forward(learner: RBTLearner, params, batch: dict, **kwargs):
+    """The model on a batch of windows (as_batch), observations standardised."""
+    return learner.model.apply(params, learner.normalize(batch["obs"]), batch["action"],
+                               batch["timestep"], batch["mask"], batch["segment"],
+                               next_obs=learner.normalize(batch["next_obs"]), **kwargs)
+
+
 def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False,
             counts: tuple[jax.Array, jax.Array, jax.Array] | None = None):
     """Mean over real bags of (Σ_B r̂ - R(B))² (each weighted by mean length / |B| with
     `length_weighted`), plus beta x the next-state MSE over real steps. `counts` (real bags, real
     steps, steps in real bags) are the denominators when `batch` is one slice of a larger batch;
     by default the batch's own."""
-    reward, next_obs = learner.model.apply(
-        params, learner.normalize(batch["obs"]), batch["action"], batch["timestep"], batch["mask"],
-        batch["segment"], deterministic=deterministic, rngs={"dropout": key})
+    reward, next_obs = forward(learner, params, batch, deterministic=deterministic,
+                               rngs={"dropout": key})
     bags, steps, bag_steps = real_counts(batch) if counts is None else counts
     errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
                         - batch["bag_reward"])
@@ -314,10 +327,9 @@ def update(learner: RBTLearner, batches: dict) -> tuple[RBTLearner, dict]:
 
 
 @jax.jit
-def predict(learner: RBTLearner, obs, action, timestep, mask, segment) -> jax.Array:
-    """r̂ (B, W) of windows, dropout off."""
-    return learner.model.apply(learner.params, learner.normalize(obs), action, timestep, mask,
-                               segment)[0]
+def predict(learner: RBTLearner, batch: dict) -> jax.Array:
+    """r̂ (B, W) of a batch of windows (as_batch), dropout off."""
+    return forward(learner, learner.params, batch)[0]
 
 
 # --------------------------------------------------------------------- numpy side: windows in, rewards out
@@ -340,8 +352,7 @@ def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> n
     call."""
     out = np.zeros(windows.mask.shape, np.float32)
     for part, b in _window_chunks(windows, batch):
-        fields = (b["obs"], b["action"], b["timestep"], b["mask"], b["segment"])
-        out[part] = np.asarray(predict(learner, *fields))[:part.stop - part.start]
+        out[part] = np.asarray(predict(learner, b))[:part.stop - part.start]
     return out
 
 
@@ -349,9 +360,7 @@ def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> n
 def readout_sums(learner: RBTLearner, batch: dict) -> jax.Array:
     """Each candidate bag's Σ_B [x_t, 1] (B, K, F + 1), x_t the readout inputs: Σ_B r̂ is this
     times [w, b]."""
-    _, _, x = learner.model.apply(learner.params, learner.normalize(batch["obs"]),
-                                  batch["action"], batch["timestep"], batch["mask"],
-                                  batch["segment"], readout_input=True)
+    _, _, x = forward(learner, learner.params, batch, readout_input=True)
     x = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
     return bag_sums(x, batch["mask"], batch["bag_lo"], batch["bag_hi"])
 

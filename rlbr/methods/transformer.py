@@ -80,10 +80,12 @@ class RewardBagTransformer(nn.Module):
     """Initial value of a learned logit added to q_t·k_t (each step's attention to itself)."""
     time_embedding: bool = True
     """Add the episode-timestep embedding to every token; without it every step reads row 0."""
+    next_state_input: bool = False
+    """The reward head also reads an MLP embedding of s_{t+1} (`next_obs`), beside h_t."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
-                 readout_input: bool = False):
+                 readout_input: bool = False, next_obs=None):
         """(r̂, ŝ), or (r̂, ŝ, x) with `readout_input`: x (B, W, F) are the inputs of the
         reward's last affine map, r̂_t = x_t·w + b (see `readout`)."""
         batch, length = mask.shape
@@ -103,9 +105,13 @@ class RewardBagTransformer(nn.Module):
         for _ in range(self.layers):
             x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
         h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)  # [out(s_t); out(a_t)]
+        g = h
+        if self.next_state_input:
+            e = nn.relu(nn.Dense(d, name="next_obs_embed")(next_obs))
+            g = jnp.concatenate([h, nn.LayerNorm()(nn.Dense(d, name="next_obs_hidden")(e))], -1)
 
         if self.bidirectional:
-            q, k, v = jnp.split(nn.Dense(2 * d + 1, name="reward_qkv")(h), [d, 2 * d], axis=-1)
+            q, k, v = jnp.split(nn.Dense(2 * d + 1, name="reward_qkv")(g), [d, 2 * d], axis=-1)
             temperature = math.sqrt(d) if self.reward_temperature is None else self.reward_temperature
             logits = jnp.einsum("bqd,bkd->bqk", q, k) / temperature
             bias = self.param("self_bias", nn.initializers.constant(self.self_bias), ())
@@ -114,9 +120,9 @@ class RewardBagTransformer(nn.Module):
             attention = jax.nn.softmax(logits, axis=-1)
             reward = jnp.einsum("bqk,bk->bq", attention, v[..., 0])
             # Σ_l α_tl (h_l·w + b) = (Σ_l α_tl h_l)·w + b, as the attention weights sum to 1.
-            features = jnp.einsum("bqk,bkf->bqf", attention, h) if readout_input else None
+            features = jnp.einsum("bqk,bkf->bqf", attention, g) if readout_input else None
         else:
-            features = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(h))
+            features = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(g))
             reward = nn.Dense(1, name="reward_out")(features)[..., 0]
         next_obs = nn.Dense(self.obs_dim, name="state_head")(h) if self.state_head else None
         return (reward, next_obs, features) if readout_input else (reward, next_obs)
