@@ -62,6 +62,7 @@ class Windows:
     obs: np.ndarray  # (B, W, obs_dim) float32
     action: np.ndarray  # (B, W, act_dim) float32
     next_obs: np.ndarray  # (B, W, obs_dim) float32
+    terminated: np.ndarray  # (B, W) bool, Gymnasium's flag
     timestep: np.ndarray  # (B, W) int32 step in the episode
     segment: np.ndarray  # (B, W) int32 equal within one window's steps (pack_windows: several)
     bag_lo: np.ndarray  # (B, K) int32
@@ -373,7 +374,8 @@ class ReplayBuffer:
         bag_mask[bag_row, slot] = True
         return Windows(index=packed(alone.index), mask=np.arange(length) < used[:, None],
                        obs=packed(alone.obs), action=packed(alone.action),
-                       next_obs=packed(alone.next_obs), timestep=packed(alone.timestep),
+                       next_obs=packed(alone.next_obs), terminated=packed(alone.terminated),
+                       timestep=packed(alone.timestep),
                        segment=packed(segment), bag_lo=bag_lo, bag_hi=bag_hi,
                        bag_reward=bag_reward, bag_mask=bag_mask)
 
@@ -472,7 +474,7 @@ class ReplayBuffer:
         bag_mask = (bag < self._bags_total) & (bag_end < (start + n)[:, None])
         return Windows(
             index=index, mask=mask, obs=self.obs[row], action=self.action[row],
-            next_obs=self.next_obs[row], timestep=self.step[row],
+            next_obs=self.next_obs[row], terminated=self.terminated[row], timestep=self.step[row],
             segment=np.zeros(index.shape, np.int32),
             bag_lo=np.where(bag_mask, bag_start - start[:, None], 0).astype(np.int32),
             bag_hi=np.where(bag_mask, bag_end - start[:, None], 0).astype(np.int32),

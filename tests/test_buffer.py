@@ -70,6 +70,7 @@ def check_windows(buf, w, length, tiled=False):
         np.testing.assert_array_equal(w.obs[b, :, 0], w.index[b].astype(np.float32))
         np.testing.assert_array_equal(w.action[b], buf.action[row])
         np.testing.assert_array_equal(w.next_obs[b], buf.next_obs[row])
+        np.testing.assert_array_equal(w.terminated[b], buf.terminated[row])
         np.testing.assert_array_equal(w.timestep[b], buf.step[row])
         inside = (table.start >= s) & (table.end < s + n)
         k = inside.sum()
@@ -196,7 +197,7 @@ def test_packed_windows_are_sampled_windows_laid_end_to_end(spec):
     alone = [buf.sample_windows(rng, rows, length) for _ in range(20)]
     index = np.concatenate([a.index for a in alone])
     mask, bag_mask = (np.concatenate([getattr(a, f) for a in alone]) for f in ("mask", "bag_mask"))
-    fields = ("obs", "action", "next_obs", "timestep")
+    fields = ("obs", "action", "next_obs", "terminated", "timestep")
     pieces = packed_pieces(w)
     assert len(pieces) > 2 * rows, "short windows should share rows"
     rows_bags = np.zeros(rows, int)

@@ -166,6 +166,18 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
     assert sum(jax.tree.leaves(changed)) == 2  # the readout's kernel and bias only
 
 
+def test_step_inputs_let_the_reward_read_the_next_state_and_the_terminated_flag():
+    """With `step_inputs` r̂ moves with s_{t+1} and the terminated flag; without, with neither."""
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 20)
+    w = buf.sample_windows(np.random.default_rng(1), 8, W)
+    for step_inputs in (False, True):
+        learner = make(config=dataclasses.replace(TINY, step_inputs=step_inputs)).learner
+        base = r_hat(learner, w)[w.mask]
+        for changed in (dataclasses.replace(w, next_obs=w.next_obs + 1.0),
+                        dataclasses.replace(w, terminated=~w.terminated)):
+            assert np.allclose(r_hat(learner, changed)[w.mask], base) != step_inputs
+
+
 def test_padding_is_inert():
     """Windows of 13-step episodes in 20-step windows: whatever the padded positions hold, the
     real positions' r̂ and the loss do not change."""

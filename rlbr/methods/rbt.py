@@ -90,11 +90,13 @@ class RBTConfig:
     after 20k steps: 0.993 against 0.986, the linear anchor 0.991; fixed:100 after 40k: 0.990,
     anchor 0.989), and on walker-walk; returns were level (benchmarks/results: reward-recovery,
     learning). Runs saved before this field existed had it on (config.from_saved)."""
-    next_state_input: bool = False
-    """The reward head also reads s_{t+1} (ours; [P][C]: no): r̂(s_t, a_t, s_{t+1}) in the
+    step_inputs: bool = False
+    """The reward head also reads step t's standardised s_t, a_t, s_{t+1}, an MLP embedding of
+    s_{t+1} and Gymnasium's terminated flag (ours; [P][C]: no): r̂(s_t, a_t, s_{t+1}) in the
     context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are functions of the step's
     motion, e.g. Hopper's forward velocity (x_{t+1} - x_t) / dt, which the causal outputs of step
-    t can only predict through learned dynamics."""
+    t can only predict through learned dynamics, and the step that ends an episode often
+    differs (Hopper withholds its healthy bonus)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
@@ -107,10 +109,14 @@ class RBTConfig:
     least_squares_readout: bool = False
     """After each fit's gradient steps, set r̂'s last affine map (the value column of the
     bidirectional layer; rbt-nobidir: the MLP head's output layer) to the exact minimum of the
-    bag loss over every live settled bag, given the rest of the network (ours; [P][C]: no). That
+    bag loss over the bags of the newest `readout_steps` live settled steps, given the rest of
+    the network (ours; [P][C]: no). That
     loss is quadratic in the map, a weighted least squares on the bags' summed readout inputs;
     gradient steps approach it slowly when bags are long, as sums over hundreds of steps are
     nearly collinear."""
+    readout_steps: int | None = 100_000
+    """How many of the newest live settled steps that least squares takes (None: all); it costs
+    one forward pass over them per fit."""
     readout_ridge: float = 1e-6
     """Ridge of that least squares, relative to the mean diagonal of its normal matrix."""
     lr: float = 1e-3
@@ -170,8 +176,8 @@ trajectory" and "10,000 total gradient steps" agree when an iteration is one gra
 trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
 1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C]."""
 
-BATCH_FIELDS = ("obs", "action", "next_obs", "timestep", "mask", "segment", "bag_lo", "bag_hi",
-                "bag_reward", "bag_mask")
+BATCH_FIELDS = ("obs", "action", "next_obs", "terminated", "timestep", "mask", "segment",
+                "bag_lo", "bag_hi", "bag_reward", "bag_mask")
 TRAIN_METRICS = ("rbt_loss", "rbt_bag_loss", "rbt_state_loss", "rbt_lr")
 RECOVERY_METRICS = ("recovery_pearson", "recovery_pearson_uniform", "recovery_bag_error")
 
@@ -212,11 +218,12 @@ class RBTLearner(struct.PyTreeNode):
             max_timestep=config.max_episode_steps, bidirectional=bidirectional,
             state_head=state_head, reward_temperature=config.reward_temperature,
             self_bias=config.self_bias, time_embedding=config.time_embedding,
-            next_state_input=config.next_state_input)
+            step_inputs=config.step_inputs)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                             jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool),
-                            next_obs=jnp.zeros((1, 1, obs_dim)))
+                            next_obs=jnp.zeros((1, 1, obs_dim)),
+                            terminated=jnp.zeros((1, 1), bool))
         learner = cls(params=params, opt_state=None, key=key, step=jnp.zeros((), jnp.int32),
                       obs_shift=jnp.zeros(obs_dim), obs_scale=jnp.ones(obs_dim), model=model,
                       config=config)
@@ -255,7 +262,8 @@ def forward(learner: RBTLearner, params, batch: dict, **kwargs):
     """The model on a batch of windows (as_batch), observations standardised."""
     return learner.model.apply(params, learner.normalize(batch["obs"]), batch["action"],
                                batch["timestep"], batch["mask"], batch["segment"],
-                               next_obs=learner.normalize(batch["next_obs"]), **kwargs)
+                               next_obs=learner.normalize(batch["next_obs"]),
+                               terminated=batch["terminated"], **kwargs)
 
 
 def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False,
@@ -517,7 +525,8 @@ class RBT(Uniform):
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
         if c.least_squares_readout:
-            windows, _ = buffer.tile_windows(buffer.oldest, buffer.settled, self.window)
+            lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
+            windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
             self.learner = solve_readout(self.learner, windows, c.relabel_batch)
         return {k: v / steps for k, v in sums.items()}
 

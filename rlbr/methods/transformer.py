@@ -80,12 +80,13 @@ class RewardBagTransformer(nn.Module):
     """Initial value of a learned logit added to q_t·k_t (each step's attention to itself)."""
     time_embedding: bool = True
     """Add the episode-timestep embedding to every token; without it every step reads row 0."""
-    next_state_input: bool = False
-    """The reward head also reads an MLP embedding of s_{t+1} (`next_obs`), beside h_t."""
+    step_inputs: bool = False
+    """The reward head also reads step t's own inputs s_t, a_t, s_{t+1} (`next_obs`), an MLP
+    embedding of s_{t+1} and the terminated flag, beside h_t."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
-                 readout_input: bool = False, next_obs=None):
+                 readout_input: bool = False, next_obs=None, terminated=None):
         """(r̂, ŝ), or (r̂, ŝ, x) with `readout_input`: x (B, W, F) are the inputs of the
         reward's last affine map, r̂_t = x_t·w + b (see `readout`)."""
         batch, length = mask.shape
@@ -106,9 +107,11 @@ class RewardBagTransformer(nn.Module):
             x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
         h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)  # [out(s_t); out(a_t)]
         g = h
-        if self.next_state_input:
+        if self.step_inputs:
             e = nn.relu(nn.Dense(d, name="next_obs_embed")(next_obs))
-            g = jnp.concatenate([h, nn.LayerNorm()(nn.Dense(d, name="next_obs_hidden")(e))], -1)
+            e = nn.LayerNorm()(nn.Dense(d, name="next_obs_hidden")(e))
+            flag = terminated[..., None].astype(obs.dtype)
+            g = jnp.concatenate([h, e, obs, action, next_obs, flag], -1)
 
         if self.bidirectional:
             q, k, v = jnp.split(nn.Dense(2 * d + 1, name="reward_qkv")(g), [d, 2 * d], axis=-1)
