@@ -143,12 +143,14 @@ def test_length_weighted_loss_is_the_least_squares_weighting():
 @pytest.mark.parametrize("cls,length_weighted", [(RBT, False), (RBT, True), (RBTNoBidir, False)])
 def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted):
     """solve_readout leaves the bag loss, taken over the same bags, with no gradient along r̂'s
-    last affine map and lower than before; the rest of the network is untouched. (The default
-    tiny ridge is needed: LayerNorm outputs sum to a constant, so without it the normal matrix
-    is singular and float32 r̂ of the huge solution missed the minimum.)"""
+    last affine map and lower than before; the rest of the network is untouched, and gradient
+    steps then train the rest but not the readout. (The default tiny ridge is needed: LayerNorm
+    outputs sum to a constant, so without it the normal matrix is singular and float32 r̂ of the
+    huge solution missed the minimum.)"""
     spec = "range:2-9"
     buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
-    config = dataclasses.replace(TINY, length_weighted=length_weighted)
+    config = dataclasses.replace(TINY, length_weighted=length_weighted,
+                                 least_squares_readout=True)
     learner = make(cls, bags=spec, config=config).learner
     windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
     solved = rbt.solve_readout(learner, windows, batch=8)
@@ -164,6 +166,15 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
     assert abs(float(grad["bias"][column])) < 1e-3 * scale
     changed = jax.tree.map(lambda a, b: bool(np.any(a != b)), learner.params, solved.params)
     assert sum(jax.tree.leaves(changed)) == 2  # the readout's kernel and bias only
+    # Gradient steps train everything but the solved readout (with the option on).
+    stepped, _ = rbt.update(solved, rbt.as_batch(buf.sample_windows(
+        np.random.default_rng(2), 2 * TINY.batch_size, W), (2, TINY.batch_size)))
+    layer, before = stepped.params["params"][name], solved.params["params"][name]
+    np.testing.assert_array_equal(layer["kernel"][:, column], before["kernel"][:, column])
+    np.testing.assert_array_equal(layer["bias"][column], before["bias"][column])
+    assert not np.array_equal(layer["kernel"], before["kernel"]) or not cls.bidirectional
+    moved = jax.tree.map(lambda a, b: bool(np.any(a != b)), solved.params, stepped.params)
+    assert sum(jax.tree.leaves(moved)) > len(jax.tree.leaves(moved)) // 2
 
 
 def test_step_inputs_let_the_reward_read_the_next_state_and_the_terminated_flag():

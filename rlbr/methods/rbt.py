@@ -107,13 +107,14 @@ class RBTConfig:
     was 0.930 and 0.942 against 0.867 and 0.913 unweighted; with fixed:100 bags it was level
     (0.963 both after 8000 steps; 0.974 against 0.976 after 16000)."""
     least_squares_readout: bool = False
-    """After each fit's gradient steps, set r̂'s last affine map (the value column of the
-    bidirectional layer; rbt-nobidir: the MLP head's output layer) to the exact minimum of the
-    bag loss over the bags of the newest `readout_steps` live settled steps, given the rest of
-    the network (ours; [P][C]: no). That
-    loss is quadratic in the map, a weighted least squares on the bags' summed readout inputs;
-    gradient steps approach it slowly when bags are long, as sums over hundreds of steps are
-    nearly collinear."""
+    """Set r̂'s last affine map (the value column of the bidirectional layer; rbt-nobidir: the
+    MLP head's output layer) to the exact minimum of the bag loss over the bags of the newest
+    `readout_steps` live settled steps, given the rest of the network, before the first gradient
+    step and after each fit (ours; [P][C]: no). That loss is quadratic in the map, a weighted
+    least squares on the bags' summed readout inputs, which gradient steps approach slowly when
+    bags are long. Gradient steps train the rest with the map frozen: without that, in a Hopper
+    run held-out r fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every
+    weight by about lr a step, however small its gradient)."""
     readout_steps: int | None = 100_000
     """How many of the newest live settled steps that least squares takes (None: all); it costs
     one forward pass over them per fit."""
@@ -320,6 +321,8 @@ def update_step(learner: RBTLearner, batch: dict) -> tuple[RBTLearner, dict]:
     key, dropout_key = jax.random.split(learner.key)
     grads, metrics = gradients(learner, batch, dropout_key)
     updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
+    if learner.config.least_squares_readout:  # solve_readout sets it; gradients train the rest
+        updates = with_readout(updates, learner.model.bidirectional, 0.0, 0.0)
     metrics["rbt_lr"] = learner.schedule(learner.step)
     learner = learner.replace(params=optax.apply_updates(learner.params, updates),
                               opt_state=opt_state, key=key, step=learner.step + 1)
@@ -517,6 +520,8 @@ class RBT(Uniform):
             obs = buffer.obs[buffer.rows(np.arange(buffer.oldest, buffer.settled))]
             self.learner = self.learner.replace(obs_shift=jnp.asarray(obs.mean(0)),
                                                 obs_scale=jnp.asarray(np.maximum(obs.std(0), 1e-2)))
+        if c.least_squares_readout and int(self.learner.step) == 0:
+            self._solve_readout(buffer)  # the readout is frozen under gradient steps
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
             draw = buffer.pack_windows if c.pack else buffer.sample_windows
@@ -525,10 +530,14 @@ class RBT(Uniform):
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
         if c.least_squares_readout:
-            lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
-            windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
-            self.learner = solve_readout(self.learner, windows, c.relabel_batch)
+            self._solve_readout(buffer)
         return {k: v / steps for k, v in sums.items()}
+
+    def _solve_readout(self, buffer: ReplayBuffer) -> None:
+        c = self.rbt
+        lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
+        windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
+        self.learner = solve_readout(self.learner, windows, c.relabel_batch)
 
     def _relabel(self, buffer: ReplayBuffer, lo: int, hi: int) -> None:
         relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
