@@ -96,7 +96,11 @@ class RBTConfig:
     context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are functions of the step's
     motion, e.g. Hopper's forward velocity (x_{t+1} - x_t) / dt, which the causal outputs of step
     t can only predict through learned dynamics, and the step that ends an episode often
-    differs (Hopper withholds its healthy bonus)."""
+    differs (Hopper withholds its healthy bonus). On Hopper data, with `least_squares_readout`,
+    held-out r after 1000 steps was 1.0000, 0.9999, 0.998 at fixed:25, fixed:100 and whole
+    episodes (linear anchor 0.985, 0.984, 0.983; default rbt 0.988, 0.982, 0.970 after 20k,
+    40k, 18k steps); Hopper's reward is linear in these inputs and the flag, so the solve does
+    most of that. Without the solve: 0.971 after 4000 steps at fixed:100."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
@@ -114,7 +118,10 @@ class RBTConfig:
     least squares on the bags' summed readout inputs, which gradient steps approach slowly when
     bags are long. Gradient steps train the rest with the map frozen: without that, in a Hopper
     run held-out r fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every
-    weight by about lr a step, however small its gradient)."""
+    weight by about lr a step, however small its gradient). Each solve is one forward pass over
+    those steps; in the loop, once per round, that is far more than the rest of rbt's cost. Alone
+    it hardly helped on Hopper data (fixed:100 0.951 against 0.947 after 4000 steps): with
+    `step_inputs` see there."""
     readout_steps: int | None = 100_000
     """How many of the newest live settled steps that least squares takes (None: all); it costs
     one forward pass over them per fit."""
