@@ -144,13 +144,13 @@ def test_length_weighted_loss_is_the_least_squares_weighting():
 def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted):
     """solve_readout leaves the bag loss, taken over the same bags, with no gradient along r̂'s
     last affine map and lower than before; the rest of the network is untouched, and gradient
-    steps then train the rest but not the readout. (The default tiny ridge is needed: LayerNorm
-    outputs sum to a constant, so without it the normal matrix is singular and float32 r̂ of the
-    huge solution missed the minimum.)"""
+    steps then train the rest but not the readout. (A tiny fixed ridge: LayerNorm outputs sum
+    to a constant, so without one the normal matrix is singular and float32 r̂ of the huge
+    solution missed the minimum.)"""
     spec = "range:2-9"
     buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
     config = dataclasses.replace(TINY, length_weighted=length_weighted,
-                                 least_squares_readout=True)
+                                 least_squares_readout=True, readout_ridge=1e-6)
     learner = make(cls, bags=spec, config=config).learner
     windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
     solved = rbt.solve_readout(learner, windows, batch=8)
@@ -175,6 +175,39 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
     assert not np.array_equal(layer["kernel"], before["kernel"]) or not cls.bidirectional
     moved = jax.tree.map(lambda a, b: bool(np.any(a != b)), solved.params, stepped.params)
     assert sum(jax.tree.leaves(moved)) > len(jax.tree.leaves(moved)) // 2
+
+
+def test_validated_ridge_fits_exact_data_exactly_and_shrinks_noisy_underdetermined_data():
+    """ridge_solve with ridge None: on noiseless, well-determined rows it picks the smallest ridge
+    and returns the exact solution; on noisy rows barely more than the unknowns it picks a larger
+    ridge, whose error on fresh rows is far lower than the tiny ridge's."""
+    rng = np.random.default_rng(0)
+    p, truth = 40, rng.normal(size=40)
+    phi = rng.normal(size=(400, p))
+    exact = rbt.ridge_solve(phi, phi @ truth, np.ones(400), None)
+    np.testing.assert_allclose(exact, truth, atol=1e-4)
+    phi = rng.normal(size=(44, p))
+    noisy = phi @ truth + 3.0 * rng.normal(size=44)
+    fresh = rng.normal(size=(1000, p))
+    error = lambda x: np.mean(np.square(fresh @ (x - truth)))
+    validated = error(rbt.ridge_solve(phi, noisy, np.ones(44), None))
+    tiny = error(rbt.ridge_solve(phi, noisy, np.ones(44), 1e-6))
+    assert validated < 0.5 * tiny, (validated, tiny)
+
+
+def test_readout_is_solved_again_only_after_readout_interval_gradient_steps():
+    """Fits of 10 steps with an interval of 20: the map is solved before step 0 and after steps
+    20 and 40; the fit from step 20 to 30 leaves it as solved (frozen under gradient steps)."""
+    buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 20)
+    config = dataclasses.replace(TINY, least_squares_readout=True, readout_interval=20,
+                                 train_steps=10)
+    method, rng = make(config=config), np.random.default_rng(0)
+    maps = [np.asarray(method.learner.params["params"]["reward_qkv"]["kernel"][:, -1])]
+    for _ in range(4):
+        method.fit(buf, rng, 10)
+        maps.append(np.asarray(method.learner.params["params"]["reward_qkv"]["kernel"][:, -1]))
+    same = [np.array_equal(a, b) for a, b in zip(maps, maps[1:])]
+    assert same == [False, False, True, False]  # solves at steps 0, 20 and 40
 
 
 def test_step_inputs_let_the_reward_read_the_next_state_and_the_terminated_flag():

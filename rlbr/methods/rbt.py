@@ -125,8 +125,15 @@ class RBTConfig:
     readout_steps: int | None = 100_000
     """How many of the newest live settled steps that least squares takes (None: all); it costs
     one forward pass over them per fit."""
-    readout_ridge: float = 1e-6
-    """Ridge of that least squares, relative to the mean diagonal of its normal matrix."""
+    readout_ridge: float | None = None
+    """Ridge of that least squares, relative to the mean diagonal of its normal matrix; None:
+    chosen at each solve from 1e-6 ... 10 by the error on every fifth bag held out (ridge_solve).
+    A fixed 1e-6 overfitted while bags were few: in a Hopper run the early solves (a few hundred
+    bags, 219 inputs) put held-out r at 0.73 and the bag loss at 1064 between 8k and 11k steps."""
+    readout_interval: int = 1
+    """Solve again after a fit only once this many gradient steps have passed since the last
+    solve (1: after every fit). In the loop the rounds have `train_steps` steps each, so 200
+    solves every 10th round."""
     lr: float = 1e-3
     """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Ours: on Hopper data
     held-out r after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
@@ -383,22 +390,39 @@ def readout_sums(learner: RBTLearner, batch: dict) -> jax.Array:
     return bag_sums(x, batch["mask"], batch["bag_lo"], batch["bag_hi"])
 
 
+RIDGE_GRID = 10.0 ** np.arange(-6, 2)
+"""Relative ridges the readout's least squares chooses from (RBTConfig.readout_ridge = None)."""
+
+
+def ridge_solve(phi: np.ndarray, target: np.ndarray, weight: np.ndarray,
+                ridge: float | None) -> np.ndarray:
+    """argmin_x Σ_i weight_i (phi_i·x - target_i)² + ridge · (mean diagonal of the normal
+    matrix) · |x|²; ridge None: the RIDGE_GRID value with the lowest weighted error on every
+    fifth row when solved on the others (the largest when there are too few rows to hold out)."""
+    if ridge is None:
+        held = np.arange(len(phi)) % 5 == 0
+        if held.all() or not held.any():
+            ridge = RIDGE_GRID[-1]
+        else:
+            errors = [np.sum(weight[held] * np.square(phi[held] @ ridge_solve(
+                phi[~held], target[~held], weight[~held], r) - target[held])) for r in RIDGE_GRID]
+            ridge = RIDGE_GRID[int(np.argmin(errors))]
+    weighted = phi * weight[:, None]
+    gram = weighted.T @ phi
+    gram += ridge * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
+    return np.linalg.solve(gram, weighted.T @ target)
+
+
 def solve_readout(learner: RBTLearner, windows: Windows, batch: int = 64) -> RBTLearner:
     """The learner with r̂'s last affine map set to the ridge least-squares minimum of its bag
     loss over the target bags of `windows` (RBTConfig.least_squares_readout)."""
     c = learner.config
-    rows, targets, lengths = [], [], []
-    for part, b in _window_chunks(windows, batch):
-        m = part.stop - part.start
-        real = b["bag_mask"][:m]
-        rows.append(np.asarray(readout_sums(learner, b), np.float64)[:m][real])
-        targets.append(b["bag_reward"][:m][real])
-        lengths.append((b["bag_hi"] - b["bag_lo"] + 1)[:m][real])
-    phi, target = np.concatenate(rows), np.concatenate(targets).astype(np.float64)
-    weight = (1.0 / np.concatenate(lengths) if c.length_weighted else np.ones(len(phi)))
-    gram = (phi * weight[:, None]).T @ phi
-    gram += c.readout_ridge * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
-    solution = np.linalg.solve(gram, (phi * weight[:, None]).T @ target)
+    phi = np.concatenate([np.asarray(readout_sums(learner, b), np.float64)[:part.stop - part.start]
+                          [windows.bag_mask[part]] for part, b in _window_chunks(windows, batch)])
+    target = windows.bag_reward[windows.bag_mask].astype(np.float64)
+    length = (windows.bag_hi - windows.bag_lo + 1)[windows.bag_mask]
+    weight = 1.0 / length if c.length_weighted else np.ones(len(phi))
+    solution = ridge_solve(phi, target, weight, c.readout_ridge)
     params = with_readout(learner.params, learner.model.bidirectional,
                           jnp.asarray(solution[:-1], jnp.float32),
                           jnp.asarray(solution[-1], jnp.float32))
@@ -522,12 +546,12 @@ class RBT(Uniform):
         (also offline: benchmarks/reward_recovery.py)."""
         if not self._fit_window(buffer):
             raise RlbrError("rbt: no settled bag to train on")
-        c, sums = self.rbt, {}
-        if int(self.learner.step) == 0:
+        c, sums, first = self.rbt, {}, int(self.learner.step)
+        if first == 0:
             obs = buffer.obs[buffer.rows(np.arange(buffer.oldest, buffer.settled))]
             self.learner = self.learner.replace(obs_shift=jnp.asarray(obs.mean(0)),
                                                 obs_scale=jnp.asarray(np.maximum(obs.std(0), 1e-2)))
-        if c.least_squares_readout and int(self.learner.step) == 0:
+        if c.least_squares_readout and first == 0:
             self._solve_readout(buffer)  # the readout is frozen under gradient steps
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
@@ -536,7 +560,8 @@ class RBT(Uniform):
             self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
-        if c.least_squares_readout:
+        interval = c.readout_interval
+        if c.least_squares_readout and int(self.learner.step) // interval > first // interval:
             self._solve_readout(buffer)
         return {k: v / steps for k, v in sums.items()}
 
