@@ -195,19 +195,25 @@ def test_validated_ridge_fits_exact_data_exactly_and_shrinks_noisy_underdetermin
     assert validated < 0.5 * tiny, (validated, tiny)
 
 
-def test_readout_is_solved_again_only_after_readout_interval_gradient_steps():
-    """Fits of 10 steps with an interval of 20: the map is solved before step 0 and after steps
-    20 and 40; the fit from step 20 to 30 leaves it as solved (frozen under gradient steps)."""
+def test_readout_is_solved_again_after_readout_interval_steps_or_readout_growth_new_data():
+    """Fits of 10 steps with an interval of 40: the map is solved before step 0 and after step
+    40; the fits between leave it as solved (frozen under gradient steps). Then new data: 40
+    settled steps (7% of the 600 the last solve took) do not make the next fit (40-50) solve
+    again, 80 (13% > readout_growth) make the fit 50-60 solve."""
     buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 20)
-    config = dataclasses.replace(TINY, least_squares_readout=True, readout_interval=20,
+    config = dataclasses.replace(TINY, least_squares_readout=True, readout_interval=40,
                                  train_steps=10)
     method, rng = make(config=config), np.random.default_rng(0)
     maps = [np.asarray(method.learner.params["params"]["reward_qkv"]["kernel"][:, -1])]
     for _ in range(4):
         method.fit(buf, rng, 10)
         maps.append(np.asarray(method.learner.params["params"]["reward_qkv"]["kernel"][:, -1]))
+    for _ in range(2):  # steps 40-50 and 50-60
+        fill(buf, 2, 20, seed=len(maps))
+        method.fit(buf, rng, 10)
+        maps.append(np.asarray(method.learner.params["params"]["reward_qkv"]["kernel"][:, -1]))
     same = [np.array_equal(a, b) for a, b in zip(maps, maps[1:])]
-    assert same == [False, False, True, False]  # solves at steps 0, 20 and 40
+    assert same == [False, True, True, False, True, False]
 
 
 def test_step_inputs_let_the_reward_read_the_next_state_and_the_terminated_flag():
