@@ -131,9 +131,9 @@ class RBTConfig:
     A fixed 1e-6 overfitted while bags were few: in a Hopper run the early solves (a few hundred
     bags, 219 inputs) put held-out r at 0.73 and the bag loss at 1064 between 8k and 11k steps."""
     readout_interval: int = 1
-    """Solve again after a fit when it crossed a multiple of this many gradient steps (1: after
-    every fit), or when `readout_growth` says so. In the loop a round has `train_steps` steps,
-    so 200 solves every 10th round."""
+    """Solve again after a fit once this many gradient steps have passed since the last solve
+    (1: after every fit), or when `readout_growth` says so. In the loop a round has
+    `train_steps` steps, so 200 solves at least every 10th round."""
     readout_growth: float = 0.1
     """Also solve again after a fit once the steps that settled since the last solve reach this
     fraction of the steps that solve took: often while the buffer is small and its data shift
@@ -488,7 +488,8 @@ class RBT(Uniform):
         self.last_train = 0  # env step of the last training round
         self.fresh_cursor = 0  # absolute: steps from here on settled after the last round
         self.refresh_cursor = 0  # absolute: where the rolling refresh goes on
-        self.solved_at = self.solved_steps = 0  # the last readout solve: settled, steps it took
+        # the last readout solve: gradient step, settled steps, steps it took
+        self.solved_step = self.solved_at = self.solved_steps = 0
         self.metrics: dict[str, float] = {}
 
     def label(self, buffer, bags, lo, hi):
@@ -566,9 +567,9 @@ class RBT(Uniform):
             self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
-        crossed = int(self.learner.step) // c.readout_interval > first // c.readout_interval
+        stale = int(self.learner.step) - self.solved_step >= c.readout_interval
         grown = buffer.settled - self.solved_at >= c.readout_growth * self.solved_steps
-        if c.least_squares_readout and (crossed or grown):
+        if c.least_squares_readout and (stale or grown):
             self._solve_readout(buffer)
         return {k: v / steps for k, v in sums.items()}
 
@@ -578,7 +579,8 @@ class RBT(Uniform):
         lo = max(lo, buffer.oldest)
         windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
         self.learner = solve_readout(self.learner, windows, c.relabel_batch)
-        self.solved_at, self.solved_steps = buffer.settled, buffer.settled - lo
+        self.solved_step, self.solved_at = int(self.learner.step), buffer.settled
+        self.solved_steps = buffer.settled - lo
 
     def _relabel(self, buffer: ReplayBuffer, lo: int, hi: int) -> None:
         relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
@@ -598,7 +600,8 @@ class RBT(Uniform):
         return {"learner": serialization.to_state_dict(self.learner), "window": self.window,
                 "trained": self.trained, "last_train": self.last_train,
                 "fresh_cursor": self.fresh_cursor, "refresh_cursor": self.refresh_cursor,
-                "solved_at": self.solved_at, "solved_steps": self.solved_steps,
+                "solved_step": self.solved_step, "solved_at": self.solved_at,
+                "solved_steps": self.solved_steps,
                 "metrics": dict(self.metrics)}
 
     def load_state_dict(self, state):
@@ -607,8 +610,8 @@ class RBT(Uniform):
         self.last_train, self.fresh_cursor = int(state["last_train"]), int(state["fresh_cursor"])
         self.refresh_cursor = int(state["refresh_cursor"])
         # absent from checkpoints written before readout_growth: solve at the next fit
-        self.solved_at, self.solved_steps = (int(state.get(k, 0)) for k in ("solved_at",
-                                                                            "solved_steps"))
+        self.solved_step, self.solved_at, self.solved_steps = (
+            int(state.get(k, 0)) for k in ("solved_step", "solved_at", "solved_steps"))
         self.metrics = {k: float(v) for k, v in state["metrics"].items()}
 
 
