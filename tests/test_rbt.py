@@ -140,8 +140,11 @@ def test_length_weighted_loss_is_the_least_squares_weighting():
                                eval_loss(plain, rbt.as_batch(w))[0], rtol=1e-6)
 
 
-@pytest.mark.parametrize("cls,length_weighted", [(RBT, False), (RBT, True), (RBTNoBidir, False)])
-def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted):
+@pytest.mark.parametrize("cls,length_weighted,step_inputs",
+                         [(RBT, False, False), (RBT, True, False), (RBTNoBidir, False, False),
+                          (RBT, False, True)])
+def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted,
+                                                                        step_inputs):
     """solve_readout leaves the bag loss, taken over the same bags, with no gradient along r̂'s
     last affine map and lower than before; the rest of the network is untouched, and gradient
     steps then train the rest but not the readout. (A tiny fixed ridge: LayerNorm outputs sum
@@ -149,7 +152,7 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
     solution missed the minimum.)"""
     spec = "range:2-9"
     buf = fill(ReplayBuffer(2000, OBS, ACT), 30, 23, spec)
-    config = dataclasses.replace(TINY, length_weighted=length_weighted,
+    config = dataclasses.replace(TINY, length_weighted=length_weighted, step_inputs=step_inputs,
                                  least_squares_readout=True, readout_ridge=1e-6)
     learner = make(cls, bags=spec, config=config).learner
     windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
@@ -164,14 +167,21 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
                           ["kernel"][:, column]).max())
     assert float(jnp.abs(grad["kernel"][:, column]).max()) < 1e-3 * scale
     assert abs(float(grad["bias"][column])) < 1e-3 * scale
+    skip = step_inputs and cls.bidirectional  # r̂ then has a skip from step t's own inputs
+    if skip:
+        skip_grad = jax.grad(bag_loss)(solved.params, solved)["params"]["reward_skip"]["kernel"]
+        assert float(jnp.abs(skip_grad).max()) < 1e-3 * scale
     changed = jax.tree.map(lambda a, b: bool(np.any(a != b)), learner.params, solved.params)
-    assert sum(jax.tree.leaves(changed)) == 2  # the readout's kernel and bias only
+    assert sum(jax.tree.leaves(changed)) == 2 + skip  # the readout (kernel, bias, skip) only
     # Gradient steps train everything but the solved readout (with the option on).
     stepped, _ = rbt.update(solved, rbt.as_batch(buf.sample_windows(
         np.random.default_rng(2), 2 * TINY.batch_size, W), (2, TINY.batch_size)))
     layer, before = stepped.params["params"][name], solved.params["params"][name]
     np.testing.assert_array_equal(layer["kernel"][:, column], before["kernel"][:, column])
     np.testing.assert_array_equal(layer["bias"][column], before["bias"][column])
+    if skip:
+        np.testing.assert_array_equal(stepped.params["params"]["reward_skip"]["kernel"],
+                                      solved.params["params"]["reward_skip"]["kernel"])
     assert not np.array_equal(layer["kernel"], before["kernel"]) or not cls.bidirectional
     moved = jax.tree.map(lambda a, b: bool(np.any(a != b)), solved.params, stepped.params)
     assert sum(jax.tree.leaves(moved)) > len(jax.tree.leaves(moved)) // 2

@@ -62,7 +62,8 @@ class RewardBagTransformer(nn.Module):
     steps of their own segment (several windows packed in one row, rlbr.buffer.pack_windows).
 
     bidirectional: r̂_t = Σ_l softmax_l(q_t·k_l / sqrt(d)) v_l over the real steps of the window
-    (the paper's layer and scale); otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).
+    (the paper's layer and scale), plus a linear skip from step t's own inputs with
+    `step_inputs`; otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).
     """
 
     obs_dim: int
@@ -82,7 +83,9 @@ class RewardBagTransformer(nn.Module):
     """Add the episode-timestep embedding to every token; without it every step reads row 0."""
     step_inputs: bool = False
     """The reward head also reads step t's own inputs s_t, a_t, s_{t+1} (`next_obs`), an MLP
-    embedding of s_{t+1} and the terminated flag, beside h_t."""
+    embedding of s_{t+1} and the terminated flag, beside h_t; the bidirectional layer's r̂_t
+    then adds a linear skip from step t's own [h_t, inputs], which its attention would mix with
+    other steps'."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
@@ -124,6 +127,9 @@ class RewardBagTransformer(nn.Module):
             reward = jnp.einsum("bqk,bk->bq", attention, v[..., 0])
             # Σ_l α_tl (h_l·w + b) = (Σ_l α_tl h_l)·w + b, as the attention weights sum to 1.
             features = jnp.einsum("bqk,bkf->bqf", attention, g) if readout_input else None
+            if self.step_inputs:  # step t's own inputs also reach r̂_t unmixed by the attention
+                reward = reward + nn.Dense(1, use_bias=False, name="reward_skip")(g)[..., 0]
+                features = jnp.concatenate([features, g], -1) if readout_input else None
         else:
             features = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(g))
             reward = nn.Dense(1, name="reward_out")(features)[..., 0]
@@ -132,10 +138,15 @@ class RewardBagTransformer(nn.Module):
 
 
 def with_readout(params: dict, bidirectional: bool, weight: jax.Array, bias: jax.Array) -> dict:
-    """`params` with r̂'s last affine map set to x·weight + bias: the value column of the
-    bidirectional layer's q/k/v projection, or the MLP head's output layer."""
+    """`params` with r̂'s last affine map set to x·weight + bias (weight a vector over x, or one
+    value for all of it): the value column of the bidirectional layer's q/k/v projection and,
+    with step inputs, the skip from them; or the MLP head's output layer."""
     name, column = ("reward_qkv", -1) if bidirectional else ("reward_out", 0)
-    layer = params["params"][name]
-    layer = {"kernel": layer["kernel"].at[:, column].set(weight),
-             "bias": layer["bias"].at[column].set(bias)}
-    return {**params, "params": {**params["params"], name: layer}}
+    layers = dict(params["params"])
+    value = layers[name]["kernel"]
+    weight = jnp.broadcast_to(weight, (value.shape[0] * (1 + ("reward_skip" in layers)),))
+    layers[name] = {"kernel": value.at[:, column].set(weight[:value.shape[0]]),
+                    "bias": layers[name]["bias"].at[column].set(bias)}
+    if "reward_skip" in layers:
+        layers["reward_skip"] = {"kernel": weight[value.shape[0]:, None]}
+    return {**params, "params": layers}
