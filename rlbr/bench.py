@@ -34,7 +34,8 @@ class BenchConfig:
     warmup: int = 2000
     """Random steps stored before the loop is timed (so updates have data)."""
     repeats: int = 3
-    """Timed blocks; the best (least disturbed) is reported."""
+    """Timed blocks; the best (least disturbed) is reported, and for the loops also the mean,
+    which holds work done only every k rounds (such as rbt's readout solves) once repeats >= k."""
     what: tuple[str, ...] = ("env", "loop")
     """env: raw vs bagged env steps; loop: SAC update bursts, the whole loop and a checkpoint."""
     overrides: tuple[str, ...] = ()
@@ -127,19 +128,21 @@ def time_loop(bc: BenchConfig) -> dict[str, float]:
             jax.block_until_ready(metrics)
 
         burst()  # compile
-        t_updates = t_loop = t_baseline = np.inf
+        t_updates, t_loop, t_baseline = np.inf, [], []
         for _ in range(bc.repeats):  # interleaved, as for the env
             t_updates = min(t_updates, _best(burst, 1))
-            t_loop = min(t_loop, _best(loop_block, 1))
+            t_loop.append(_best(loop_block, 1))
             if compare:
-                t_baseline = min(t_baseline, _best(baseline_block, 1))
+                t_baseline.append(_best(baseline_block, 1))
         trainer.save_checkpoint()  # the first write holds every full buffer block
         loop_block()
         t_ckpt = _best(trainer.save_checkpoint, 1)
-    result = {"sac_updates_s": t_updates, "loop_s": t_loop, "checkpoint_s": t_ckpt,
-              "checkpoint_every": TrainConfig().checkpoint_every}
+    result = {"sac_updates_s": t_updates, "loop_s": min(t_loop), "loop_mean_s": np.mean(t_loop),
+              "checkpoint_s": t_ckpt, "checkpoint_every": TrainConfig().checkpoint_every}
     if compare:
-        result |= {"baseline_loop_s": t_baseline, "loop_over_baseline": t_loop / t_baseline}
+        result |= {"baseline_loop_s": min(t_baseline), "baseline_loop_mean_s": np.mean(t_baseline),
+                   "loop_over_baseline": min(t_loop) / min(t_baseline),
+                   "mean_loop_over_baseline": np.mean(t_loop) / np.mean(t_baseline)}
     return result
 
 
@@ -174,6 +177,9 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
         if "loop_over_baseline" in result:
             print(f"  whole loop ({bc.baseline})  {ms['baseline_loop_s']:9.1f} ms / 1k steps   "
                   f"{bc.method} / {bc.baseline} {result['loop_over_baseline']:.3f}x")
+            print(f"  mean of the {bc.repeats} blocks    {ms['loop_mean_s']:9.1f} vs "
+                  f"{ms['baseline_loop_mean_s']:.1f} ms / 1k steps   "
+                  f"{result['mean_loop_over_baseline']:.3f}x")
         if "env" in bc.what:
             result["loop_over_env_plus_updates"] = result["loop_s"] / (
                 result["wrapped_env_s"] + result["sac_updates_s"])
