@@ -96,11 +96,14 @@ class RBTConfig:
     context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are functions of the step's
     motion, e.g. Hopper's forward velocity (x_{t+1} - x_t) / dt, which the causal outputs of step
     t can only predict through learned dynamics, and the step that ends an episode often
-    differs (Hopper withholds its healthy bonus). On Hopper data, with `least_squares_readout`,
-    held-out r after 1000 steps was 1.0000, 0.9999, 0.998 at fixed:25, fixed:100 and whole
-    episodes (linear anchor 0.985, 0.984, 0.983; default rbt 0.988, 0.982, 0.970 after 20k,
-    40k, 18k steps); Hopper's reward is linear in these inputs and the flag, so the solve does
-    most of that. Without the solve: 0.971 after 4000 steps at fixed:100."""
+    differs (Hopper withholds its healthy bonus). The bidirectional layer's r̂_t also gets a
+    linear skip from step t's own inputs, which its attention would mix with other steps'. On
+    Hopper data, with `least_squares_readout`, held-out r after 1000 steps was 1.0000, 0.9999,
+    0.998 at fixed:25, fixed:100 and whole episodes (linear anchor 0.985, 0.984, 0.983; default
+    rbt 0.988, 0.982, 0.970 after 20k, 40k, 18k steps); Hopper's reward is linear in these
+    inputs and the flag, so the solve does most of that. Without the solve: 0.971 after 4000
+    steps at fixed:100. Returns did not follow: four Hopper runs with both options (r̂ r 0.99+)
+    ended below the default's on the same seeds (benchmarks/results/learning)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
@@ -119,7 +122,7 @@ class RBTConfig:
     bags are long. Gradient steps train the rest with the map frozen: without that, in a Hopper
     run held-out r fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every
     weight by about lr a step, however small its gradient). Each solve is one forward pass over
-    those steps; in the loop, once per round, that is far more than the rest of rbt's cost. Alone
+    those steps, so `readout_interval` and `readout_growth` say when a fit solves again. Alone
     it hardly helped on Hopper data (fixed:100 0.951 against 0.947 after 4000 steps): with
     `step_inputs` see there."""
     readout_steps: int | None = 100_000
@@ -127,9 +130,9 @@ class RBTConfig:
     one forward pass over them per fit."""
     readout_ridge: float | None = None
     """Ridge of that least squares, relative to the mean diagonal of its normal matrix; None:
-    chosen at each solve from 1e-6 ... 10 by the error on every fifth bag held out (ridge_solve).
-    A fixed 1e-6 overfitted while bags were few: in a Hopper run the early solves (a few hundred
-    bags, 219 inputs) put held-out r at 0.73 and the bag loss at 1064 between 8k and 11k steps."""
+    chosen at each solve from 1e-6 ... 10 by the error on every fifth bag held out (ridge_solve),
+    as early in a run the bags can be fewer than the inputs (438 on Hopper with `step_inputs`:
+    the attended and the skipped ones)."""
     readout_interval: int = 1
     """Solve again after a fit once this many gradient steps have passed since the last solve
     (1: after every fit), or when `readout_growth` says so. In the loop a round has
