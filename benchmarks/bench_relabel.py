@@ -46,13 +46,17 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", choices=("default", "paper"), default="default")
     parser.add_argument("--micro-batches", type=int, default=1, help="rbt.micro_batches")
+    parser.add_argument("--least-squares", action="store_true",
+                        help="rbt.step_inputs and rbt.least_squares_readout, and time the solve")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(args.capacity, OBS, ACT)
     for _ in range(args.capacity // 100_000):
         add_steps(buf, rng, 100_000)
     config = apply_profile(TrainConfig(), args.profile)
-    rbt = dataclasses.replace(config.rbt, micro_batches=args.micro_batches)
+    rbt = dataclasses.replace(config.rbt, micro_batches=args.micro_batches,
+                              step_inputs=args.least_squares,
+                              least_squares_readout=args.least_squares)
     config = dataclasses.replace(config, bags="fixed:100", rbt=rbt)
     c = config.rbt
     method = RBT(config, OBS, ACT)
@@ -84,6 +88,11 @@ def main() -> None:
                    lambda: method._relabel(buf, lo, buf.settled))
     total += timed(f"refresh slice ({refresh:,} steps)",
                    lambda: method._relabel(buf, buf.oldest, buf.oldest + refresh))
+    if args.least_squares:  # at a full buffer a solve is due every `rounds` rounds
+        rounds = min(c.readout_interval / c.train_steps,
+                     c.readout_growth * c.readout_steps / c.train_every)
+        total += timed(f"readout solve ({c.readout_steps:,} steps), once in {rounds:g} rounds",
+                       lambda: method._solve_readout(buf)) / rounds
     mirror = DeviceMirror(buf)
     agent = sac.SAC.create(jax.random.PRNGKey(0), OBS, ACT, config.sac)
     sac_s = timed(f"SAC updates ({c.train_every}, batch {config.sac.batch_size})",

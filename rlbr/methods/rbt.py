@@ -133,10 +133,10 @@ class RBTConfig:
     chosen at each solve from 1e-6 ... 10 by the error on every fifth bag held out (ridge_solve),
     as early in a run the bags can be fewer than the inputs (438 on Hopper with `step_inputs`:
     the attended and the skipped ones)."""
-    readout_interval: int = 1
-    """Solve again after a fit once this many gradient steps have passed since the last solve
-    (1: after every fit), or when `readout_growth` says so. In the loop a round has
-    `train_steps` steps, so 200 solves at least every 10th round."""
+    readout_interval: int = 200
+    """Solve again after a fit once this many gradient steps have passed since the last solve,
+    or when `readout_growth` says so: in the loop (rounds of `train_steps` = 20) at least every
+    10th round; offline fits of 200 steps or more solve after each fit."""
     readout_growth: float = 0.1
     """Also solve again after a fit once the steps that settled since the last solve reach this
     fraction of the steps that solve took: often while the buffer is small and its data shift
