@@ -102,7 +102,7 @@ class RBTConfig:
     0.998 at fixed:25, fixed:100 and whole episodes (linear anchor 0.985, 0.984, 0.983; default
     rbt 0.988, 0.982, 0.970 after 20k, 40k, 18k steps); Hopper's reward is linear in these
     inputs and the flag, so the solve does most of that. Without the solve: 0.971 after 4000
-    steps at fixed:100. Returns did not follow: four Hopper runs with both options (r̂ r 0.99+)
+    steps at fixed:100. Returns did not follow: five Hopper runs with both options (r̂ r 0.99+)
     ended below the default's on the same seeds (benchmarks/results/learning)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
