@@ -402,6 +402,16 @@ RIDGE_GRID = 10.0 ** np.arange(-6, 2)
 """Relative ridges the readout's least squares chooses from (RBTConfig.readout_ridge = None)."""
 
 
+def _normal_equations(phi: np.ndarray, target: np.ndarray, weight: np.ndarray):
+    weighted = phi * weight[:, None]
+    return weighted.T @ phi, weighted.T @ target
+
+
+def _ridge(gram: np.ndarray, rhs: np.ndarray, ridge: float) -> np.ndarray:
+    scale = max(np.trace(gram) / len(gram), 1e-12)
+    return np.linalg.solve(gram + ridge * scale * np.eye(len(gram)), rhs)
+
+
 def ridge_solve(phi: np.ndarray, target: np.ndarray, weight: np.ndarray,
                 ridge: float | None) -> np.ndarray:
     """argmin_x Σ_i weight_i (phi_i·x - target_i)² + ridge · (mean diagonal of the normal
@@ -412,13 +422,11 @@ def ridge_solve(phi: np.ndarray, target: np.ndarray, weight: np.ndarray,
         if held.all() or not held.any():
             ridge = RIDGE_GRID[-1]
         else:
-            errors = [np.sum(weight[held] * np.square(phi[held] @ ridge_solve(
-                phi[~held], target[~held], weight[~held], r) - target[held])) for r in RIDGE_GRID]
+            fit = _normal_equations(phi[~held], target[~held], weight[~held])  # formed once
+            errors = [np.sum(weight[held] * np.square(phi[held] @ _ridge(*fit, r) - target[held]))
+                      for r in RIDGE_GRID]
             ridge = RIDGE_GRID[int(np.argmin(errors))]
-    weighted = phi * weight[:, None]
-    gram = weighted.T @ phi
-    gram += ridge * max(np.trace(gram) / len(gram), 1e-12) * np.eye(len(gram))
-    return np.linalg.solve(gram, weighted.T @ target)
+    return _ridge(*_normal_equations(phi, target, weight), ridge)
 
 
 def solve_readout(learner: RBTLearner, windows: Windows, batch: int = 64) -> RBTLearner:
