@@ -159,18 +159,17 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
     solved = rbt.solve_readout(learner, windows, batch=8)
     batch = rbt.as_batch(windows)
     bag_loss = lambda params, l: rbt.loss_fn(params, l, batch, l.key, True)[1]["rbt_bag_loss"]
-    before, after = bag_loss(learner.params, learner), bag_loss(solved.params, solved)
+    loss_and_grad = jax.jit(jax.value_and_grad(bag_loss))
+    (before, start), (after, end) = (loss_and_grad(l.params, l) for l in (learner, solved))
     assert after < 0.5 * before
     name, column = ("reward_qkv", -1) if cls.bidirectional else ("reward_out", 0)
-    grad = jax.grad(bag_loss)(solved.params, solved)["params"][name]
-    scale = float(jnp.abs(jax.grad(bag_loss)(learner.params, learner)["params"][name]
-                          ["kernel"][:, column]).max())
+    grad = end["params"][name]
+    scale = float(jnp.abs(start["params"][name]["kernel"][:, column]).max())
     assert float(jnp.abs(grad["kernel"][:, column]).max()) < 1e-3 * scale
     assert abs(float(grad["bias"][column])) < 1e-3 * scale
     skip = step_inputs and cls.bidirectional  # r̂ then has a skip from step t's own inputs
     if skip:
-        skip_grad = jax.grad(bag_loss)(solved.params, solved)["params"]["reward_skip"]["kernel"]
-        assert float(jnp.abs(skip_grad).max()) < 1e-3 * scale
+        assert float(jnp.abs(end["params"]["reward_skip"]["kernel"]).max()) < 1e-3 * scale
     changed = jax.tree.map(lambda a, b: bool(np.any(a != b)), learner.params, solved.params)
     assert sum(jax.tree.leaves(changed)) == 2 + skip  # the readout (kernel, bias, skip) only
     # Gradient steps train everything but the solved readout (with the option on).

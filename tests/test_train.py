@@ -119,32 +119,37 @@ def _wait_for_row(csv_path: Path, env_step: int, proc: subprocess.Popen) -> None
         time.sleep(0.01)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM])
-def test_interrupted_run_resumes_to_the_same_result(tmp_path, signum):
-    """Kill a run mid-episode after its first checkpoint; resuming it gives the eval.csv of a run
-    that was never interrupted."""
+def test_interrupted_runs_resume_to_the_same_result(tmp_path):
+    """Kill one run (SIGKILL) after its first checkpoint and stop another (SIGTERM) mid-episode past
+    it; resuming each gives the eval.csv of a run that was never interrupted."""
     flags = _flags(Path("."), **{"--steps": "1200"})[2:]
     whole = _cli(["--out", "whole", *flags], tmp_path)
-    cut = _cli(["--out", "cut", *flags], tmp_path)
-    cut_dir = run_path(str(tmp_path / "cut"), "Pendulum-v1", "fixed:20", "uniform", 0)
-    _wait_for(cut_dir / "checkpoint" / "checkpoint.json", cut)
-    if signum == signal.SIGTERM:  # past the periodic checkpoint: SIGTERM must write its own
-        _wait_for_row(cut_dir / "train.csv", 300, cut)
-    cut.send_signal(signum)
-    _, err = cut.communicate(timeout=120)
-    if signum == signal.SIGTERM:
-        assert cut.returncode == 128 + signal.SIGTERM and "--resume" in err
-        assert json.loads((cut_dir / "checkpoint" / "checkpoint.json").read_text())["step"] > 250
-    else:
-        assert cut.returncode == -signal.SIGKILL
-    assert not (cut_dir / "summary.json").exists()
-    resumed = _cli(["--out", "cut", "--resume", *flags], tmp_path)
-    assert resumed.wait(timeout=300) == 0, resumed.communicate()
-    assert whole.wait(timeout=300) == 0, whole.communicate()
+    signals = {"killed": signal.SIGKILL, "stopped": signal.SIGTERM}
+    cuts = {name: _cli(["--out", name, *flags], tmp_path) for name in signals}
+    dirs = {name: run_path(str(tmp_path / name), "Pendulum-v1", "fixed:20", "uniform", 0)
+            for name in signals}
+    for name, signum in signals.items():
+        _wait_for(dirs[name] / "checkpoint" / "checkpoint.json", cuts[name])
+        if signum == signal.SIGTERM:  # past the periodic checkpoint: SIGTERM must write its own
+            _wait_for_row(dirs[name] / "train.csv", 300, cuts[name])
+        cuts[name].send_signal(signum)
+    for name, signum in signals.items():
+        _, err = cuts[name].communicate(timeout=120)
+        if signum == signal.SIGTERM:
+            assert cuts[name].returncode == 128 + signal.SIGTERM and "--resume" in err
+            checkpoint = json.loads((dirs[name] / "checkpoint" / "checkpoint.json").read_text())
+            assert checkpoint["step"] > 250
+        else:
+            assert cuts[name].returncode == -signal.SIGKILL
+        assert not (dirs[name] / "summary.json").exists()
+    resumed = [_cli(["--out", name, "--resume", *flags], tmp_path) for name in signals]
+    for proc in (*resumed, whole):
+        assert proc.wait(timeout=300) == 0, proc.communicate()
     whole_dir = run_path(str(tmp_path / "whole"), "Pendulum-v1", "fixed:20", "uniform", 0)
-    assert (cut_dir / "eval.csv").read_text() == (whole_dir / "eval.csv").read_text()
-    steps = [int(r["env_step"]) for r in read_csv(cut_dir / "train.csv")]
-    assert steps == list(range(100, 1201, 100))  # no row lost or repeated across the resume
+    for cut_dir in dirs.values():
+        assert (cut_dir / "eval.csv").read_text() == (whole_dir / "eval.csv").read_text()
+        steps = [int(r["env_step"]) for r in read_csv(cut_dir / "train.csv")]
+        assert steps == list(range(100, 1201, 100))  # no row lost or repeated across the resume
 
 
 def _error_line(capsys) -> str:
