@@ -4,13 +4,15 @@ rolling refresh slice, per 1000 env steps, against the 1000 SAC updates of the s
 With the defaults (train_every 1000, refresh_steps 10,000) each 1000 env steps cost one round of
 `train_steps` gradient steps, a relabel of the ~1000 new steps, and a refresh of 10,000 steps
 (the whole buffer with refresh_steps None, as the paper profile). Synthetic 1000-step episodes
-with bags of 100 (obs 17, act 6, as bench_buffer.py). Also times the full refresh (every live step
-relabelled at once). With `--profile paper` it times what the issue asks of the published model,
-one gradient step and the full relabel (a round is `train_steps` such steps); `--micro-batches 8`
-slices each step's windows (rbt.micro_batches), without which that step asks for 18.5 GB.
+with bags of 100 (obs 17, act 6, as bench_buffer.py), and the readout solve's share
+(rbt.least_squares_readout, on in the default profile: one solve over `readout_steps` steps every
+so many rounds). Also times the full refresh (every live step relabelled at once). With
+`--profile paper` it times what the issue asks of the published model, one gradient step and the
+full relabel (a round is `train_steps` such steps); `--micro-batches 8` slices each step's windows
+(rbt.micro_batches), without which that step asks for 18.5 GB.
 
     python benchmarks/bench_relabel.py [--capacity 1000000] [--repeats 3] [--profile paper]
-        [--micro-batches 8]
+        [--micro-batches 8] [--step-inputs]
 """
 
 import argparse
@@ -46,8 +48,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", choices=("default", "paper"), default="default")
     parser.add_argument("--micro-batches", type=int, default=1, help="rbt.micro_batches")
-    parser.add_argument("--least-squares", action="store_true",
-                        help="rbt.step_inputs and rbt.least_squares_readout, and time the solve")
+    parser.add_argument("--step-inputs", action="store_true", help="rbt.step_inputs")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(args.capacity, OBS, ACT)
@@ -55,8 +56,7 @@ def main() -> None:
         add_steps(buf, rng, 100_000)
     config = apply_profile(TrainConfig(), args.profile)
     rbt = dataclasses.replace(config.rbt, micro_batches=args.micro_batches,
-                              step_inputs=args.least_squares,
-                              least_squares_readout=args.least_squares)
+                              step_inputs=args.step_inputs)
     config = dataclasses.replace(config, bags="fixed:100", rbt=rbt)
     c = config.rbt
     method = RBT(config, OBS, ACT)
@@ -88,7 +88,7 @@ def main() -> None:
                    lambda: method._relabel(buf, lo, buf.settled))
     total += timed(f"refresh slice ({refresh:,} steps)",
                    lambda: method._relabel(buf, buf.oldest, buf.oldest + refresh))
-    if args.least_squares:  # at a full buffer a solve is due every `rounds` rounds
+    if c.least_squares_readout:  # at a full buffer a solve is due every `rounds` rounds
         rounds = min(c.readout_interval / c.train_steps,
                      c.readout_growth * c.readout_steps / c.train_every)
         total += timed(f"readout solve ({c.readout_steps:,} steps), once in {rounds:g} rounds",

@@ -343,22 +343,34 @@ def test_without_the_time_embedding_r_hat_ignores_the_timesteps():
 # --------------------------------------------------------------------- learning
 
 
-@pytest.fixture(scope="module")
-def trained():
+def train_three_rounds(config: RBTConfig = TINY):
     """RBT after three rounds (600 gradient steps) on 400 episodes of 20 steps with bags of 5."""
     buf = fill(ReplayBuffer(10_000, OBS, ACT), 400, 20)
-    method = make()
+    method = make(config=config)
     for k in range(3):
         metrics = method.update(buf, jax.random.PRNGKey(k), 1000 + k * TINY.train_every)
     return method, buf, metrics
 
 
-def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(trained):
+@pytest.fixture(scope="module")
+def trained():
+    return train_three_rounds()
+
+
+@pytest.fixture(scope="module")
+def trained_by_gradient():
+    """As `trained` with r̂'s readout trained by gradient steps, as in the paper profile."""
+    return train_three_rounds(dataclasses.replace(TINY, least_squares_readout=False))
+
+
+@pytest.mark.parametrize("model", ["trained", "trained_by_gradient"])
+def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(model, request):
     """On the training bags, per-bag sums of r̂ match the bag rewards; on held-out episodes,
     r̂ correlates with the hidden step reward far better than the uniform share does (measured:
-    r 0.999 against 0.449; held-out bag-sum error 0.10 against a mean |R(B)| of 4.1; with the
-    timestep embedding on, 0.996 and 0.32)."""
-    method, buf, metrics = trained
+    r 0.999 against 0.449 with the readout solved or trained by gradient; held-out bag-sum error
+    0.11 and 0.10 against a mean |R(B)| of 4.1; by gradient with the timestep embedding on,
+    0.996 and 0.32)."""
+    method, buf, metrics = request.getfixturevalue(model)
     assert method.learner.step == 600
     train = method.recovery(buf, buf.oldest, buf.settled)
     mean_bag = np.abs(buf.bags().reward).mean()

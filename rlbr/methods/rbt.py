@@ -113,18 +113,22 @@ class RBTConfig:
     On Hopper data with whole-episode bags (7..509 steps) held-out r after 2000 and 4000 steps
     was 0.930 and 0.942 against 0.867 and 0.913 unweighted; with fixed:100 bags it was level
     (0.963 both after 8000 steps; 0.974 against 0.976 after 16000)."""
-    least_squares_readout: bool = False
+    least_squares_readout: bool = True
     """Set r̂'s last affine map (the value column of the bidirectional layer; rbt-nobidir: the
     MLP head's output layer) to the exact minimum of the bag loss over the bags of the newest
     `readout_steps` live settled steps, given the rest of the network, before the first gradient
-    step and after each fit (ours; [P][C]: no). That loss is quadratic in the map, a weighted
-    least squares on the bags' summed readout inputs, which gradient steps approach slowly when
-    bags are long. Gradient steps train the rest with the map frozen: without that, in a Hopper
-    run held-out r fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every
-    weight by about lr a step, however small its gradient). Each solve is one forward pass over
-    those steps, so `readout_interval` and `readout_growth` say when a fit solves again. Alone
-    it hardly helped on Hopper data (fixed:100 0.951 against 0.947 after 4000 steps): with
-    `step_inputs` see there."""
+    step and after each fit (ours; [P][C]: no; the paper profile has it off). That loss is
+    quadratic in the map, a weighted least squares on the bags' summed readout inputs, which
+    gradient steps approach slowly when bags are long: on walker-walk at fixed:100 the
+    gradient-trained map left r̂ noise while the walker lay on the floor (reward 0.02 a step,
+    nearly constant in a bag; r̂'s within-bag std 0.015-0.021) and two 100k-step runs ended at
+    75 and 50 (uniform 377, oracle 955); with the solve (lr 1e-3) 593 and 804, offline r 0.31 ->
+    0.81 on that run's buffer. On Hopper it kept the returns (four seeds 1798 in the mean
+    against 1188). Gradient steps train the rest with the map frozen: without that, held-out r
+    fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every weight by about
+    lr a step, however small its gradient); see `lr` for the rate they need. Each solve is one
+    forward pass over those steps, so `readout_interval` and `readout_growth` say when a fit
+    solves again."""
     readout_steps: int | None = 100_000
     """How many of the newest live settled steps that least squares takes (None: all); it costs
     one forward pass over them per fit."""
@@ -142,9 +146,13 @@ class RBTConfig:
     fraction of the steps that solve took: often while the buffer is small and its data shift
     fast, rarely later. With a map solved on the first 5000 steps and kept for 5 rounds, held-out
     r in Hopper runs fell to 0.80 and 0.86 at 8k-9k steps (bag loss 28 at 7k)."""
-    lr: float = 1e-3
-    """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Ours: on Hopper data
-    held-out r after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
+    lr: float = 3e-4
+    """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Under the solved
+    readout (`least_squares_readout`) 1e-3 was unstable: from a Hopper run's last checkpoint the
+    squared bag-sum error rose from 63 after a solve to 6276 in nine 20-step rounds, at 3e-4 it
+    stayed within 65-105 (benchmarks/probe_readout.py), and in Hopper runs rounds with a bag
+    loss above 500 fell from 18-51 of 96 to 2-4. With the map trained by gradient steps instead,
+    held-out r on Hopper data after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
     weight_decay: float = 1e-4
     """AdamW weight decay on kernels and the timestep table ([P][C]: 1e-4)."""
     warmup_steps: int = 100
@@ -190,7 +198,7 @@ class RBTConfig:
 PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
-    self_bias=0.0, time_embedding=True,
+    self_bias=0.0, time_embedding=True, least_squares_readout=False,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to

@@ -157,7 +157,8 @@ def uses_section(method: str, section: str) -> bool:
     return section == "sac" or method == section or method.startswith(section + "-")
 
 
-SAVED_BEFORE_FIELD = {"rbt": {"time_embedding": True, "readout_interval": 1}}
+SAVED_BEFORE_FIELD = {"rbt": {"time_embedding": True, "readout_interval": 1,
+                              "least_squares_readout": False}}
 """Fields whose default changed after runs were saved without them: the value those runs had."""
 
 
