@@ -376,13 +376,14 @@ def predict(learner: RBTLearner, batch: dict) -> jax.Array:
 # --------------------------------------------------------------------- numpy side: windows in, rewards out
 
 
-def _window_chunks(windows: Windows, batch: int):
+def _window_chunks(windows: Windows, batch: int, whole: bool = False):
     """(slice, padded fields) for `batch` windows at a time; the last chunk is padded with empty
-    windows to a power of two (>= 8) to bound compilations."""
+    windows to a power of two (>= 8) to bound compilations, or with `whole` to `batch` (one
+    compilation, for passes over many windows, where a part-empty chunk costs little)."""
     n = len(windows.index)
     for start in range(0, n, batch):
         m = min(batch, n - start)
-        size = min(batch, max(8, 1 << (m - 1).bit_length()))
+        size = batch if whole else min(batch, max(8, 1 << (m - 1).bit_length()))
         part = slice(start, start + m)
         pad = lambda x: np.concatenate([x, np.zeros((size - m, *x.shape[1:]), x.dtype)])
         yield part, {f: pad(getattr(windows, f)[part]) for f in BATCH_FIELDS}
@@ -442,7 +443,8 @@ def solve_readout(learner: RBTLearner, windows: Windows, batch: int = 64) -> RBT
     loss over the target bags of `windows` (RBTConfig.least_squares_readout)."""
     c = learner.config
     phi = np.concatenate([np.asarray(readout_sums(learner, b), np.float64)[:part.stop - part.start]
-                          [windows.bag_mask[part]] for part, b in _window_chunks(windows, batch)])
+                          [windows.bag_mask[part]]
+                          for part, b in _window_chunks(windows, batch, whole=True)])
     target = windows.bag_reward[windows.bag_mask].astype(np.float64)
     length = (windows.bag_hi - windows.bag_lo + 1)[windows.bag_mask]
     weight = 1.0 / length if c.length_weighted else np.ones(len(phi))
