@@ -122,9 +122,9 @@ class RBTConfig:
     gradient steps approach slowly when bags are long: on walker-walk at fixed:100 the
     gradient-trained map left r̂ noise while the walker lay on the floor (reward 0.02 a step,
     nearly constant in a bag; r̂'s within-bag std 0.015-0.021) and two 100k-step runs ended at
-    75 and 50 (uniform 377, oracle 955); with the solve (lr 1e-3) 593 and 804, offline r 0.31 ->
-    0.81 on that run's buffer. On Hopper it kept the returns (four seeds 1798 in the mean
-    against 1188). Gradient steps train the rest with the map frozen: without that, held-out r
+    75 and 50 (uniform 377, oracle 955); with the solve 814 and 499 (offline r 0.31 -> 0.81 on
+    that run's buffer). Hopper and Pendulum returns stayed level (five seeds each: 964 against
+    1183, p = 0.52; -156.8 both; benchmarks/results/learning). Gradient steps train the rest with the map frozen: without that, held-out r
     fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every weight by about
     lr a step, however small its gradient); see `lr` for the rate they need. Each solve is one
     forward pass over those steps, so `readout_interval` and `readout_growth` say when a fit
