@@ -21,7 +21,7 @@ from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
 from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
-from rlbr.train.config import TrainConfig, from_saved
+from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved
 from rlbr.train.loop import _resumed_config, train
 from rlbr.train.rundir import read_csv, run_path
 
@@ -233,23 +233,26 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capsys, damage):
     assert not (directory / "summary.json").exists()  # refused, not overwritten
 
 
-def test_runs_saved_before_a_default_changed_keep_the_value_they_ran_with(tmp_path):
-    """rbt.time_embedding's default went from on to off. A spec.json written before the field
-    existed resumes and sweeps as the run it was (with the embedding); runs of methods that
-    never read the rbt section are unaffected."""
-    assert not TrainConfig().rbt.time_embedding
+@pytest.mark.parametrize("field", ["time_embedding", "least_squares_readout"])
+def test_runs_saved_before_a_default_changed_keep_the_value_they_ran_with(tmp_path, field):
+    """rbt.time_embedding's default went from on to off, rbt.least_squares_readout's from off to
+    on. A spec.json written before the field existed resumes and sweeps as the run it was;
+    runs of methods that never read the rbt section are unaffected."""
+    default = getattr(TrainConfig().rbt, field)
+    legacy_value = SAVED_BEFORE_FIELD["rbt"][field]
+    assert legacy_value != default
     for method, status in (("rbt", "conflict"), ("rbt-none", "conflict"), ("uniform", "partial")):
-        config = TrainConfig(method=method, out=str(tmp_path))
+        config = TrainConfig(method=method, out=str(tmp_path / field))
         saved = json.loads(json.dumps(dataclasses.asdict(config)))
-        del saved["rbt"]["time_embedding"]
-        legacy = method != "uniform"
-        assert from_saved(saved).rbt.time_embedding == legacy
-        assert _resumed_config(config, saved).rbt.time_embedding == legacy
+        del saved["rbt"][field]
+        expected = legacy_value if method != "uniform" else default
+        assert getattr(from_saved(saved).rbt, field) == expected
+        assert getattr(_resumed_config(config, saved).rbt, field) == expected
         directory = run_path(config.out, config.env, config.bags, method, config.seed)
         directory.mkdir(parents=True)
         (directory / "spec.json").write_text(json.dumps({"config": saved}))
         assert run_status(Run(config)) == status
-        saved["rbt"]["time_embedding"] = False  # written since: taken as it is
-        assert not from_saved(saved).rbt.time_embedding
+        saved["rbt"][field] = default  # written since: taken as it is
+        assert getattr(from_saved(saved).rbt, field) == default
         (directory / "spec.json").write_text(json.dumps({"config": saved}))
         assert run_status(Run(config)) == "partial"
