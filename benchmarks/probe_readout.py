@@ -14,7 +14,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -45,7 +44,6 @@ def main() -> None:
     for lr in args.lr:
         method = rbt.RBT(config, buffer.obs.shape[1], buffer.action.shape[1])
         method.load_state_dict(state["method"])
-        method.learner = jax.tree.map(jnp.asarray, method.learner)
         method._solve_readout(buffer)
         learner = method.learner.replace(config=dataclasses.replace(method.rbt, lr=lr))
         c, rng = learner.config, np.random.default_rng(0)

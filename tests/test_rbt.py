@@ -424,6 +424,17 @@ def test_label_is_uniform_until_trained_then_the_model():
     np.testing.assert_array_equal(buf.reward[:lo], before[:lo])
 
 
+def test_a_method_restored_before_its_first_fit_solves_its_readout_and_trains():
+    """A run stopped (SIGTERM) before rbt's first fit resumes from a checkpoint whose learner
+    never trained; its first fit solves the readout into the restored parameters."""
+    blob = serialization.msgpack_serialize(jax.device_get(make().state_dict()))
+    restored = make()
+    restored.load_state_dict(serialization.msgpack_restore(blob))
+    before = restored.learner.params
+    restored.fit(fill(ReplayBuffer(1000, OBS, ACT), 40, 20), np.random.default_rng(0), 1)
+    assert restored.learner.step == 1 and not leaves_equal(restored.learner.params, before)
+
+
 def test_schedule_and_state_dict_round_trip(trained):
     """Rounds come every train_every env steps with train_steps gradient steps, and relabel the
     new steps plus a refresh slice; a restored method predicts and updates identically."""

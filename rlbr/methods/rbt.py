@@ -626,7 +626,9 @@ class RBT(Uniform):
                 "metrics": dict(self.metrics)}
 
     def load_state_dict(self, state):
-        self.learner = serialization.from_state_dict(self.learner, state["learner"])
+        # as device arrays, like a fresh learner's: the readout solve writes into params with .at
+        self.learner = jax.tree.map(jnp.asarray,
+                                    serialization.from_state_dict(self.learner, state["learner"]))
         self.window, self.trained = int(state["window"]), bool(state["trained"])
         self.last_train, self.fresh_cursor = int(state["last_train"]), int(state["fresh_cursor"])
         self.refresh_cursor = int(state["refresh_cursor"])
