@@ -124,11 +124,11 @@ class RBTConfig:
     nearly constant in a bag; r̂'s within-bag std 0.015-0.021) and two 100k-step runs ended at
     75 and 50 (uniform 377, oracle 955); with the solve 814 and 499 (offline r 0.31 -> 0.81 on
     that run's buffer). Hopper and Pendulum returns stayed level (five seeds each: 964 against
-    1183, p = 0.52; -156.8 both; benchmarks/results/learning). Gradient steps train the rest with the map frozen: without that, held-out r
-    fell from 0.98 to 0.70 in one 20-step round after a solve (Adam moves every weight by about
-    lr a step, however small its gradient); see `lr` for the rate they need. Each solve is one
-    forward pass over those steps, so `readout_interval` and `readout_growth` say when a fit
-    solves again."""
+    1183, p = 0.52; -156.8 both; benchmarks/results/learning). Gradient steps train the rest
+    with the map frozen: without that, held-out r fell from 0.98 to 0.70 in one 20-step round
+    after a solve (Adam moves every weight by about lr a step, however small its gradient); see
+    `lr` for the rate they need. Each solve is one forward pass over those steps, so
+    `readout_interval` and `readout_growth` say when a fit solves again."""
     readout_steps: int | None = 100_000
     """How many of the newest live settled steps that least squares takes (None: all); it costs
     one forward pass over them per fit."""
@@ -151,7 +151,7 @@ class RBTConfig:
     readout (`least_squares_readout`) 1e-3 was unstable: from a Hopper run's last checkpoint the
     squared bag-sum error rose from 63 after a solve to 6276 in nine 20-step rounds, at 3e-4 it
     stayed within 65-105 (benchmarks/probe_readout.py), and in Hopper runs rounds with a bag
-    loss above 500 fell from 18-51 of 96 to 2-4. With the map trained by gradient steps instead,
+    loss above 500 fell from 18-51 of 96 to 1-4. With the map trained by gradient steps instead,
     held-out r on Hopper data after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
     weight_decay: float = 1e-4
     """AdamW weight decay on kernels and the timestep table ([P][C]: 1e-4)."""
