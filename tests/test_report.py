@@ -137,6 +137,21 @@ def test_settings_that_differ_get_their_own_columns(tmp_path):
     assert not table.cells[row, "sac"].bold
 
 
+def test_runs_linked_in_from_elsewhere_are_gathered_once(tmp_path):
+    """Runs kept in two places, linked into one tree; a link back up the tree is no cycle."""
+    for seed in range(2):
+        make_run(tmp_path / "store-a", "Hopper-v5", "fixed:100", "rbt", seed, 10.0 + seed)
+        make_run(tmp_path / "store-b", "Hopper-v5", "fixed:100", "ircr", seed, 5.0 + seed)
+    root = tmp_path / "table"
+    root.mkdir()
+    (root / "a").symlink_to(tmp_path / "store-a")
+    (root / "b").symlink_to(tmp_path / "store-b" / "Hopper-v5")
+    (root / "b-again").symlink_to(tmp_path / "store-b" / "Hopper-v5")
+    (root / "loop").symlink_to(root)
+    found = sorted((r.config["method"], r.config["seed"], r.final) for r in gather(root))
+    assert found == [("ircr", 0, 5.0), ("ircr", 1, 6.0), ("rbt", 0, 10.0), ("rbt", 1, 11.0)]
+
+
 def test_command_line_formats_and_plots(runs, tmp_path, capsys):
     for seed in range(2):  # a bag-length axis and RBT variants, for those figures
         for bags in ("fixed:25", "fixed:100", "traj"):

@@ -1,6 +1,6 @@
 """`rlbr report DIR`: run directories as the paper's tables (markdown, LaTeX or CSV) and figures.
 
-Every run directory under DIR (one with a spec.json) is gathered, and so is every run named by a
+Every run directory under DIR (one with a spec.json; symlinked folders are followed) is gathered, and so is every run named by a
 sweep manifest under DIR (`<name>.sweep.json`, written by `rlbr sweep`), so that runs that never
 started show as missing instead of vanishing. Rows are (env, bag setting), columns are methods;
 a method run with several settings (a sweep's `vary`, or two budgets in one DIR) gets a column
@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import fnmatch
 import io
 import json
 import os
@@ -84,19 +85,33 @@ def read_run(directory: Path, config: dict) -> RunRecord:
     return RunRecord(directory, config, status, final, curve, summary.get("error", ""))
 
 
+def find_files(root: Path, pattern: str) -> list[Path]:
+    """Files under `root` matching `pattern`, sorted. Symlinked folders are followed (a table
+    is often gathered from links to runs kept elsewhere), each real folder once."""
+    found, seen = [], set()
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:  # a link cycle, or a second link to the same folder
+            subfolders.clear()
+            continue
+        seen.add(real)
+        found += [Path(folder) / f for f in fnmatch.filter(files, pattern)]
+    return sorted(found)
+
+
 def gather(root: Path) -> list[RunRecord]:
     """The runs under `root`, in the order of the sweep manifests, then by path."""
     root = Path(root)
     if not root.is_dir():
         raise RlbrError(f"{root} is not a directory")
     records: dict[Path, RunRecord] = {}
-    for manifest in sorted(root.rglob("*.sweep.json")):
+    for manifest in find_files(root, "*.sweep.json"):
         for entry in (_read_json(manifest) or {}).get("runs", []):
             directory = (manifest.parent / entry["dir"]).resolve()
             spec = _read_json(directory / "spec.json")
             records.setdefault(directory, read_run(directory, spec["config"]) if spec
                                else RunRecord(directory, entry["config"], "missing"))
-    for spec_file in sorted(root.rglob("spec.json")):
+    for spec_file in find_files(root, "spec.json"):
         directory = spec_file.parent.resolve()
         spec = _read_json(spec_file)
         if directory not in records and spec and "config" in spec:
@@ -340,7 +355,7 @@ def cmd_report(argv: list[str]) -> int:
     args = tyro.cli(ReportArgs, args=argv, prog="rlbr report")
     root = Path(args.dir)
     records = gather(root)
-    manifests = sorted(root.rglob("*.sweep.json"))
+    manifests = find_files(root, "*.sweep.json")
     title = args.title or ", ".join(m.name.removesuffix(".sweep.json") for m in manifests) or root.name
     table = make_table(records, paper_order=not manifests)
     text = {"md": lambda: to_markdown(table, title), "latex": lambda: to_latex(table, title),
