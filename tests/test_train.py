@@ -75,6 +75,7 @@ def test_every_method_trains_end_to_end(tmp_path, method):
     assert np.isfinite(float(rows[0]["return_mean"]))
     train_rows = read_csv(run_dir(config) / "train.csv")
     assert len(train_rows) == 4 and np.isfinite(float(train_rows[-1]["critic_loss"]))
+    assert "nan" not in (run_dir(config) / "train.csv").read_text()  # undefined is left blank
     spec = json.loads((run_dir(config) / "spec.json").read_text())
     assert spec["config"]["method"] == method and "jax" in spec["versions"]
     assert list((run_dir(config) / "tb").iterdir())

@@ -37,7 +37,6 @@ model's r̂ afterwards, so SAC never sees unlabelled steps.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import jax
@@ -524,8 +523,9 @@ class RBT(Uniform):
             return self.metrics
         if not self._fit_window(buffer):
             return self.metrics
-        held_out = (self.recovery(buffer, self.fresh_cursor, buffer.settled) if self.trained
-                    else dict.fromkeys(RECOVERY_METRICS, math.nan))
+        # Before the first fit there is no r̂ to score: the metrics are left out (blank in
+        # train.csv, absent in tensorboard) rather than logged as nan.
+        held_out = self.recovery(buffer, self.fresh_cursor, buffer.settled) if self.trained else {}
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
         metrics = self.fit(buffer, rng, c.train_steps if self.trained else c.pretrain_steps)
         if self.trained:
@@ -546,9 +546,10 @@ class RBT(Uniform):
 
     def recovery(self, buffer: ReplayBuffer, lo: int, hi: int) -> dict[str, float]:
         """diagnostics.recovery of r̂ on the live settled steps [lo, hi), with the uniform share's
-        Pearson r beside it for reference. The step reward is read here only, never in training."""
+        Pearson r beside it for reference (empty when there are no such steps). The step reward
+        is read here only, never in training."""
         if hi <= lo:
-            return dict.fromkeys(RECOVERY_METRICS, math.nan)
+            return {}
         idx = np.arange(lo, hi)
         truth = buffer.step_reward[buffer.rows(idx)]
         return {**recovery(self.predict(buffer, lo, hi), truth, buffer.bags(), lo),
