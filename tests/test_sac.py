@@ -1,5 +1,7 @@
-"""SAC: determinism, the squashed-Gaussian density, replay-window sampling, truncation
-bootstrapping, serialisation, and learning Pendulum-v1 from dense rewards."""
+"""SAC: determinism, the reward scale, the squashed-Gaussian density, replay-window sampling,
+truncation bootstrapping, serialisation, and learning Pendulum-v1 from dense rewards."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +44,22 @@ def test_update_is_deterministic():
     assert int(first.step) == BURST
     assert leaves_equal(first, again)
     assert not leaves_equal(first.actor_params, other.actor_params)
+
+
+def test_reward_scale_is_a_scaled_reward():
+    """--sac.reward-scale c on rewards r trains exactly as c * r with no scale."""
+    data = random_data()
+    scaled_data = {**data, "reward": 4.0 * data["reward"]}
+    key = jax.random.PRNGKey(0)
+    scaled = update(SAC.create(key, 3, 2, dataclasses.replace(SMALL, reward_scale=4.0)), data, 0,
+                    CAPACITY, CAPACITY, BURST)[0]
+    by_hand = update(SAC.create(key, 3, 2, SMALL), scaled_data, 0, CAPACITY, CAPACITY, BURST)[0]
+    unscaled = update(SAC.create(key, 3, 2, SMALL), data, 0, CAPACITY, CAPACITY, BURST)[0]
+    close = lambda a, b: all(np.allclose(x, y, rtol=1e-5, atol=1e-6)
+                             for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert close(scaled.critic_params, by_hand.critic_params)
+    assert close(scaled.actor_params, by_hand.actor_params)
+    assert not close(scaled.critic_params, unscaled.critic_params)
 
 
 def test_tanh_normal_log_prob():

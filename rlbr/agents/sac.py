@@ -45,6 +45,9 @@ class SACConfig:
     log_std_max: float = 2.0
     backup_entropy: bool = True
     """Subtract alpha * log pi(a'|s') in the critic target."""
+    reward_scale: float = 1.0
+    """Multiplies the reward in the critic target (after any method's own normalisation), as the
+    SAC paper's reward scale: it sets the reward's weight against the entropy bonus."""
 
 
 class SAC(struct.PyTreeNode):
@@ -145,7 +148,7 @@ def update_step(agent: SAC, batch: dict[str, jax.Array]) -> tuple[SAC, dict[str,
 
     # 1. Critic target from the current actor and the target critic.
     next_q = soft_value(agent, batch["next_obs"], critic_key)
-    target_q = batch["reward"] + cfg.gamma * batch["discount"] * next_q
+    target_q = cfg.reward_scale * batch["reward"] + cfg.gamma * batch["discount"] * next_q
 
     # 2. Critic regression: sum over the Q heads, mean over the batch.
     def critic_loss_fn(params):
