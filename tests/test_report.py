@@ -77,7 +77,7 @@ def test_paired_t_test_bolds_best_and_not_significantly_worse(runs):
     assert ttest_ind(BEST, PAIRED, alternative="greater").pvalue > 0.05  # unpaired: no difference
     assert {c for c, cell in hopper.items() if cell.bold} == {"rbt", "ircr"}
     # hc: one finished seed of four, so one seed in common with the best: no test, not bold
-    assert hopper["hc"].finals == {0: 90.0} and hopper["hc"].seeds == 4
+    assert hopper["hc"].scores == {0: 90.0} and hopper["hc"].seeds == 4
     assert not hopper["hc"].tested and not hopper["hc"].bold
 
 
@@ -85,9 +85,9 @@ def test_the_best_is_the_highest_mean_among_cells_with_results(runs):
     table = make_table(gather(runs))
     ant = {c: table.cells.get((("Ant-v5", "narrow"), c)) for c in table.columns}
     assert ant["rbt"].bold and ant["ircr"].bold  # identical returns on every seed: not worse
-    assert ant["sac"].finals == {} and not ant["sac"].bold and ant["hc"] is None
+    assert ant["sac"].scores == {} and not ant["sac"].bold and ant["hc"] is None
     broad = table.cells[("Ant-v5", "broad"), "rbt"]
-    assert broad.finals == {0: 7.0} and broad.seeds == 2 and broad.bold
+    assert broad.scores == {0: 7.0} and broad.seeds == 2 and broad.bold
 
 
 def test_markdown_marks_every_run_that_did_not_finish(runs):
@@ -120,7 +120,7 @@ def test_latex_and_csv(runs):
     hc = next(r for r in rows if r["env"] == "Hopper-v5" and r["method"] == "hc")
     assert (hc["finished"], hc["failed"], hc["unfinished"], hc["tested"]) == ("1", "1", "2", "0")
     broad = next(r for r in rows if r["bags"] == "broad")
-    assert broad["missing"] == "1" and broad["finals"] == "0:7"
+    assert broad["missing"] == "1" and broad["scores"] == "0:7"
 
 
 def test_settings_that_differ_get_their_own_columns(tmp_path):
@@ -150,6 +150,31 @@ def test_runs_linked_in_from_elsewhere_are_gathered_once(tmp_path):
     (root / "loop").symlink_to(root)
     found = sorted((r.config["method"], r.config["seed"], r.final) for r in gather(root))
     assert found == [("ircr", 0, 5.0), ("ircr", 1, 6.0), ("rbt", 0, 10.0), ("rbt", 1, 11.0)]
+
+
+def test_last_k_scores_each_run_by_its_last_evaluations(tmp_path, capsys):
+    """A spike at the last evaluation wins the final-return table, not the last-3 one."""
+    root = tmp_path / "runs"
+    curves = {"rbt": [[10, 20, 90], [12, 18, 80]], "ircr": [[50, 50, 50], [52, 48, 50]]}
+    for method, per_seed in curves.items():
+        for seed, returns in enumerate(per_seed):
+            run = make_run(root, "Hopper-v5", "fixed:100", method, seed, 0.0)
+            (run / "eval.csv").write_text("env_step,return_mean,return_std,returns\n" + "".join(
+                f"{1000 * (i + 1)},{r},0.0,{r}\n" for i, r in enumerate(returns)))
+    row = ("Hopper-v5", "fixed:100")
+    final = make_table(gather(root))
+    assert final.cells[row, "rbt"].scores == {0: 90.0, 1: 80.0}
+    last3 = make_table(gather(root), last=3)
+    assert last3.cells[row, "rbt"].scores == {0: 40.0, 1: 110 / 3}
+    assert last3.cells[row, "ircr"].scores == {0: 50.0, 1: 50.0}
+    assert last3.cells[row, "ircr"].bold and not last3.cells[row, "rbt"].bold
+    assert "averaged over the last 3 evaluations" in to_markdown(last3, "t")
+    assert make_table(gather(root), last=10).cells[row, "rbt"].scores == {0: 40.0, 1: 110 / 3}
+    with pytest.raises(RlbrError, match="--last must be at least 1"):
+        make_table(gather(root), last=0)
+    assert main(["report", str(root), "--last", "0"]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "--last must be at least 1" in error
 
 
 def test_command_line_formats_and_plots(runs, tmp_path, capsys):

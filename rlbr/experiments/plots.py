@@ -124,7 +124,7 @@ def bag_length(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path
         x = np.arange(len(settings))
         for column in table.columns:
             cells = [table.cells.get(((env, b), column)) for b in settings]
-            points = [(i, c.mean, c.std) for i, c in zip(x, cells) if c is not None and c.finals]
+            points = [(i, c.mean, c.std) for i, c in zip(x, cells) if c is not None and c.scores]
             if points:
                 i, mean, std = map(np.array, zip(*points))
                 ax.errorbar(i, mean, yerr=std, marker="o", capsize=3, color=colors[column],
@@ -143,14 +143,14 @@ def bag_length(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path
 def ablation(table: Table, out_dir: Path, colors: dict[str, str]) -> list[Path]:
     variants = [c for c in table.columns if c.split(" ")[0] in RBT_VARIANTS]
     rows = [row for row in table.rows
-            if sum(bool(table.cells.get((row, c)) and table.cells[row, c].finals) for c in variants) >= 2]
+            if sum(bool(table.cells.get((row, c)) and table.cells[row, c].scores) for c in variants) >= 2]
     if not rows:
         return []
     fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(rows) * len(variants) / 2), 4.0))
     width = 0.8 / len(variants)
     for k, column in enumerate(variants):
         cells = [table.cells.get((row, column)) for row in rows]
-        points = [(i, c.mean, c.std) for i, c in enumerate(cells) if c is not None and c.finals]
+        points = [(i, c.mean, c.std) for i, c in enumerate(cells) if c is not None and c.scores]
         if points:
             i, mean, std = map(np.array, zip(*points))
             ax.bar(i + (k - (len(variants) - 1) / 2) * width, mean, width, yerr=std, capsize=3,

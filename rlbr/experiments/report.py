@@ -8,7 +8,8 @@ per setting, labelled with what differs.
 
 A cell is the mean (std over seeds, ddof=0) of the final evaluation return: the last row of each
 finished run's eval.csv, i.e. the mean true return of its evaluation episodes with the
-deterministic policy. Bold marks the best mean of the row and every method that is not
+deterministic policy (with `--last K`, each run's mean over its last K evaluations, which
+evens out a policy whose return swings from one evaluation to the next, as Hopper's do). Bold marks the best mean of the row and every method that is not
 significantly worse: a one-sided paired t-test (H1: the best is better), paired by seed over the
 seeds both finished, at 5% (differences that are the same on every seed have no t statistic:
 such a method is worse exactly when it is behind). A method sharing fewer than 2 seeds with the
@@ -159,8 +160,8 @@ def _label(records: list[RunRecord]) -> None:
 # ------------------------------------------------------------------------------------- the table
 @dataclasses.dataclass
 class Cell:
-    finals: dict[int, float]
-    """Seed -> final return of the finished runs."""
+    scores: dict[int, float]
+    """Seed -> score of the finished runs: the final return, or the mean of the last evaluations."""
     seeds: int
     """Seeds the cell has in all (finished or not)."""
     bold: bool = False
@@ -168,11 +169,11 @@ class Cell:
 
     @property
     def mean(self) -> float:
-        return float(np.mean(list(self.finals.values())))
+        return float(np.mean(list(self.scores.values())))
 
     @property
     def std(self) -> float:
-        return float(np.std(list(self.finals.values())))
+        return float(np.std(list(self.scores.values())))
 
 
 @dataclasses.dataclass
@@ -181,6 +182,8 @@ class Table:
     columns: list[str]
     cells: dict[tuple[tuple[str, str], str], Cell]
     records: list[RunRecord]
+    last: int = 1
+    """Evaluations per run averaged into its score."""
 
     def not_finished(self) -> list[RunRecord]:
         return [r for r in self.records if r.status != "finished"]
@@ -190,9 +193,11 @@ def _order(values: typing.Iterable) -> list:
     return list(dict.fromkeys(values))
 
 
-def make_table(records: list[RunRecord], paper_order: bool = False) -> Table:
+def make_table(records: list[RunRecord], paper_order: bool = False, last: int = 1) -> Table:
     """Rows and columns in the order the records come (a manifest's), or methods in the paper's
-    order with `paper_order`."""
+    order with `paper_order`; each finished run scored by the mean of its last `last` evaluations."""
+    if last < 1:
+        raise RlbrError(f"--last must be at least 1 (evaluations per run), got {last}")
     rows = _order(r.row for r in records)
     columns = _order(r.label for r in records)
     if paper_order:
@@ -203,18 +208,18 @@ def make_table(records: list[RunRecord], paper_order: bool = False) -> Table:
         for column in columns:
             group = [r for r in records if r.row == row and r.label == column]
             if group:
-                cells[row, column] = Cell({r.config["seed"]: r.final for r in group
-                                           if r.status == "finished"},
+                cells[row, column] = Cell({r.config["seed"]: float(np.mean(r.curve[1][-last:]))
+                                           for r in group if r.status == "finished"},
                                           len({r.config["seed"] for r in group}))
         _bold(row, [c for c in columns if (row, c) in cells], cells)
-    return Table(rows, columns, cells, records)
+    return Table(rows, columns, cells, records, last)
 
 
 def _bold(row, columns: list[str], cells: dict) -> None:
     """Bold the best mean and every cell not significantly worse (one-sided paired t-test)."""
     from scipy.stats import ttest_rel
 
-    present = [c for c in columns if cells[row, c].finals]
+    present = [c for c in columns if cells[row, c].scores]
     if not present:
         return
     best = cells[row, max(present, key=lambda c: cells[row, c].mean)]
@@ -223,11 +228,11 @@ def _bold(row, columns: list[str], cells: dict) -> None:
         cell = cells[row, column]
         if cell is best:
             continue
-        common = sorted(set(best.finals) & set(cell.finals))
+        common = sorted(set(best.scores) & set(cell.scores))
         if len(common) < 2:
             cell.tested = False
             continue
-        ours, theirs = [best.finals[s] for s in common], [cell.finals[s] for s in common]
+        ours, theirs = [best.scores[s] for s in common], [cell.scores[s] for s in common]
         differences = np.subtract(ours, theirs)
         if np.ptp(differences) == 0:  # no spread, no t statistic: worse iff behind on every seed
             cell.bold = differences[0] <= 0
@@ -235,11 +240,15 @@ def _bold(row, columns: list[str], cells: dict) -> None:
             cell.bold = ttest_rel(ours, theirs, alternative="greater").pvalue >= ALPHA
 
 
-CAPTION = ("Final evaluation return, mean (std over seeds): the last row of each finished run's "
-           "eval.csv (mean true return of its evaluation episodes, deterministic policy). Bold: "
-           "the best mean of the row and every method not significantly worse by a one-sided "
-           "paired t-test at 5% (scipy.stats.ttest_rel, alternative='greater', paired by seed "
-           "over the seeds both finished).")
+def caption(last: int) -> str:
+    score = ("Final evaluation return, mean (std over seeds): the last row of each finished run's "
+             "eval.csv" if last == 1 else
+             f"Evaluation return averaged over the last {last} evaluations of each finished run, "
+             f"mean (std over seeds): the last {last} rows of its eval.csv")
+    return (f"{score} (mean true return of its evaluation episodes, deterministic policy). Bold: "
+            "the best mean of the row and every method not significantly worse by a one-sided "
+            "paired t-test at 5% (scipy.stats.ttest_rel, alternative='greater', paired by seed "
+            "over the seeds both finished).")
 MARKS = ("[k/n]: only k of the cell's n seeds finished, the rest are left out. —: no finished "
          "run. ‡: fewer than 2 seeds in common with the best, so no test and not bold.")
 
@@ -247,14 +256,14 @@ MARKS = ("[k/n]: only k of the cell's n seeds finished, the rest are left out. �
 def _cell_text(cell: Cell | None, bold: tuple[str, str]) -> str:
     if cell is None:
         return ""
-    if not cell.finals:
+    if not cell.scores:
         text = "—"
     else:
         text = f"{cell.mean:.2f} ({cell.std:.2f})"
         if cell.bold:
             text = bold[0] + text + bold[1]
-    if len(cell.finals) < cell.seeds:
-        text += f" [{len(cell.finals)}/{cell.seeds}]"
+    if len(cell.scores) < cell.seeds:
+        text += f" [{len(cell.scores)}/{cell.seeds}]"
     if not cell.tested:
         text += " ‡"
     return text
@@ -274,7 +283,7 @@ def _status_lines(table: Table) -> list[str]:
 
 
 def to_markdown(table: Table, title: str) -> str:
-    out = [f"**{title}.** {CAPTION}", "",
+    out = [f"**{title}.** {caption(table.last)}", "",
            "| env | bags | " + " | ".join(table.columns) + " |",
            "|---|---|" + "---|" * len(table.columns)]
     for row in table.rows:
@@ -297,9 +306,9 @@ def _tex(text: str) -> str:
 
 def to_latex(table: Table, title: str) -> str:
     notes = _status_lines(table)
-    caption = f"{title}. {CAPTION} {MARKS}" + (f" {len(notes)} runs did not finish." if notes else "")
+    text = f"{title}. {caption(table.last)} {MARKS}" + (f" {len(notes)} runs did not finish." if notes else "")
     out = [r"% needs \usepackage{booktabs}", r"\begin{table}[t]", r"\centering",
-           rf"\caption{{{_tex(caption)}}}", r"\begin{tabular}{ll" + "r" * len(table.columns) + "}",
+           rf"\caption{{{_tex(text)}}}", r"\begin{tabular}{ll" + "r" * len(table.columns) + "}",
            r"\toprule", "env & bags & " + " & ".join(_tex(c) for c in table.columns) + r" \\",
            r"\midrule"]
     for row in table.rows:
@@ -315,7 +324,7 @@ def to_csv(table: Table) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer)
     writer.writerow(["env", "bags", "method", "mean", "std", "finished", "seeds", "bold", "tested",
-                     "failed", "unfinished", "missing", "finals"])
+                     "failed", "unfinished", "missing", "scores"])
     for row in table.rows:
         for column in table.columns:
             cell = table.cells.get((row, column))
@@ -323,11 +332,11 @@ def to_csv(table: Table) -> str:
                 continue
             group = [r for r in table.records if r.row == row and r.label == column]
             count = {s: sum(r.status == s for r in group) for s in ("failed", "unfinished", "missing")}
-            writer.writerow([*row, column, f"{cell.mean:.6g}" if cell.finals else "",
-                             f"{cell.std:.6g}" if cell.finals else "", len(cell.finals), cell.seeds,
+            writer.writerow([*row, column, f"{cell.mean:.6g}" if cell.scores else "",
+                             f"{cell.std:.6g}" if cell.scores else "", len(cell.scores), cell.seeds,
                              int(cell.bold), int(cell.tested), count["failed"],
                              count["unfinished"], count["missing"],
-                             " ".join(f"{s}:{v:.6g}" for s, v in sorted(cell.finals.items()))])
+                             " ".join(f"{s}:{v:.6g}" for s, v in sorted(cell.scores.items()))])
     return buffer.getvalue()
 
 
@@ -347,6 +356,9 @@ class ReportArgs:
     """Where the PNGs go (default: DIR/plots)."""
     title: str | None = None
     """Table title (default: the sweep names, or DIR's name)."""
+    last: int = 1
+    """Score each run by the mean of its last K evaluations (1: its final one; a run with fewer
+    averages all it has)."""
 
 
 def cmd_report(argv: list[str]) -> int:
@@ -357,7 +369,7 @@ def cmd_report(argv: list[str]) -> int:
     records = gather(root)
     manifests = find_files(root, "*.sweep.json")
     title = args.title or ", ".join(m.name.removesuffix(".sweep.json") for m in manifests) or root.name
-    table = make_table(records, paper_order=not manifests)
+    table = make_table(records, paper_order=not manifests, last=args.last)
     text = {"md": lambda: to_markdown(table, title), "latex": lambda: to_latex(table, title),
             "csv": lambda: to_csv(table)}[args.format]()
     if args.out:
