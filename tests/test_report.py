@@ -148,7 +148,7 @@ def test_runs_linked_in_from_elsewhere_are_gathered_once(tmp_path):
     (root / "b").symlink_to(tmp_path / "store-b" / "Hopper-v5")
     (root / "b-again").symlink_to(tmp_path / "store-b" / "Hopper-v5")
     (root / "loop").symlink_to(root)
-    found = sorted((r.config["method"], r.config["seed"], r.final) for r in gather(root))
+    found = sorted((r.config["method"], r.config["seed"], r.score()) for r in gather(root))
     assert found == [("ircr", 0, 5.0), ("ircr", 1, 6.0), ("rbt", 0, 10.0), ("rbt", 1, 11.0)]
 
 

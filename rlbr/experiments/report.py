@@ -1,19 +1,20 @@
 """`rlbr report DIR`: run directories as the paper's tables (markdown, LaTeX or CSV) and figures.
 
-Every run directory under DIR (one with a spec.json; symlinked folders are followed) is gathered, and so is every run named by a
-sweep manifest under DIR (`<name>.sweep.json`, written by `rlbr sweep`), so that runs that never
-started show as missing instead of vanishing. Rows are (env, bag setting), columns are methods;
-a method run with several settings (a sweep's `vary`, or two budgets in one DIR) gets a column
-per setting, labelled with what differs.
+Every run directory under DIR (one with a spec.json; symlinked folders are followed) is gathered,
+and so is every run named by a sweep manifest under DIR (`<name>.sweep.json`, written by `rlbr
+sweep`), so that runs that never started show as missing instead of vanishing. Rows are (env, bag
+setting), columns are methods; a method run with several settings (a sweep's `vary`, or two budgets
+in one DIR) gets a column per setting, labelled with what differs.
 
 A cell is the mean (std over seeds, ddof=0) of the final evaluation return: the last row of each
 finished run's eval.csv, i.e. the mean true return of its evaluation episodes with the
-deterministic policy (with `--last K`, each run's mean over its last K evaluations, which
-evens out a policy whose return swings from one evaluation to the next, as Hopper's do). Bold marks the best mean of the row and every method that is not
-significantly worse: a one-sided paired t-test (H1: the best is better), paired by seed over the
-seeds both finished, at 5% (differences that are the same on every seed have no t statistic:
-such a method is worse exactly when it is behind). A method sharing fewer than 2 seeds with the
-best is not tested and not bold. Unfinished, failed and missing runs are counted in each cell and listed under the table.
+deterministic policy (with `--last K`, each run's mean over its last K evaluations, which evens out
+a policy whose return swings from one evaluation to the next, as Hopper's do). Bold marks the best
+mean of the row and every method that is not significantly worse: a one-sided paired t-test (H1:
+the best is better), paired by seed over the seeds both finished, at 5% (differences that are the
+same on every seed have no t statistic: such a method is worse exactly when it is behind). A method
+sharing fewer than 2 seeds with the best is not tested and not bold. Unfinished, failed and missing
+runs are counted in each cell and listed under the table.
 """
 
 from __future__ import annotations
@@ -48,8 +49,6 @@ class RunRecord:
     config: dict
     status: str
     """finished, failed, unfinished (started, no final summary) or missing (never started)."""
-    final: float | None = None
-    """Final evaluation return of a finished run."""
     curve: tuple[np.ndarray, np.ndarray] | None = None
     """(env_step, return_mean) of every evaluation so far."""
     error: str = ""
@@ -59,6 +58,10 @@ class RunRecord:
     @property
     def row(self) -> tuple[str, str]:
         return self.config["env"], self.config["bags"]
+
+    def score(self, last: int = 1) -> float:
+        """The mean of the last `last` evaluation returns (all of them if there are fewer)."""
+        return float(np.mean(self.curve[1][-last:]))
 
 
 def _read_json(path: Path) -> dict | None:
@@ -82,8 +85,7 @@ def read_run(directory: Path, config: dict) -> RunRecord:
         pass
     if status == "finished" and curve is None:
         status = "unfinished"  # a summary without evaluations is not a result
-    final = float(curve[1][-1]) if status == "finished" else None
-    return RunRecord(directory, config, status, final, curve, summary.get("error", ""))
+    return RunRecord(directory, config, status, curve, summary.get("error", ""))
 
 
 def find_files(root: Path, pattern: str) -> list[Path]:
@@ -195,7 +197,8 @@ def _order(values: typing.Iterable) -> list:
 
 def make_table(records: list[RunRecord], paper_order: bool = False, last: int = 1) -> Table:
     """Rows and columns in the order the records come (a manifest's), or methods in the paper's
-    order with `paper_order`; each finished run scored by the mean of its last `last` evaluations."""
+    order with `paper_order`; each finished run scored by the mean of its last `last`
+    evaluations."""
     if last < 1:
         raise RlbrError(f"--last must be at least 1 (evaluations per run), got {last}")
     rows = _order(r.row for r in records)
@@ -208,8 +211,8 @@ def make_table(records: list[RunRecord], paper_order: bool = False, last: int = 
         for column in columns:
             group = [r for r in records if r.row == row and r.label == column]
             if group:
-                cells[row, column] = Cell({r.config["seed"]: float(np.mean(r.curve[1][-last:]))
-                                           for r in group if r.status == "finished"},
+                cells[row, column] = Cell({r.config["seed"]: r.score(last) for r in group
+                                           if r.status == "finished"},
                                           len({r.config["seed"] for r in group}))
         _bold(row, [c for c in columns if (row, c) in cells], cells)
     return Table(rows, columns, cells, records, last)
@@ -306,7 +309,9 @@ def _tex(text: str) -> str:
 
 def to_latex(table: Table, title: str) -> str:
     notes = _status_lines(table)
-    text = f"{title}. {caption(table.last)} {MARKS}" + (f" {len(notes)} runs did not finish." if notes else "")
+    text = f"{title}. {caption(table.last)} {MARKS}"
+    if notes:
+        text += f" {len(notes)} runs did not finish."
     out = [r"% needs \usepackage{booktabs}", r"\begin{table}[t]", r"\centering",
            rf"\caption{{{_tex(text)}}}", r"\begin{tabular}{ll" + "r" * len(table.columns) + "}",
            r"\toprule", "env & bags & " + " & ".join(_tex(c) for c in table.columns) + r" \\",
