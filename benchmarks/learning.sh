@@ -10,7 +10,8 @@
 # Usage: OUT=/path/to/runs [JOBS="Pendulum-v1 rbt
 # Hopper-v5 rbt 3 4"] [CORES="0 1"] [EXTRA="--hc.history gru"] bash benchmarks/learning.sh
 # (one worker per core of CORES; EXTRA is added to every run's flags: give such runs their own OUT,
-# since the run directories are named by env, bags, method and seed only)
+# since the run directories are named by env, bags, method and seed only; TRAIN replaces
+# `rlbr train`, e.g. TRAIN="python benchmarks/ircr_probe.py" for a method registered by a script)
 set -u
 OUT=${OUT:-runs/learning}
 JOBS=${JOBS:-$(for m in oracle sac uniform ircr rrd rbt hc lirpg shaping rnd; do
@@ -35,8 +36,8 @@ worker() {  # worker CORE: runs every job no other worker has claimed (mkdir is 
     name=$(echo "$args" | tr -c 'A-Za-z0-9.:-' '_')
     mkdir "$OUT/claims/$name" 2>/dev/null || continue
     log="$OUT/logs/$name.log"
-    echo "$(date -u +%FT%TZ) core $1: rlbr train $args"
-    nice -n 10 taskset -c "$1" rlbr train $args ${EXTRA:-} --out "$OUT" --resume --no-progress \
+    echo "$(date -u +%FT%TZ) core $1: ${TRAIN:-rlbr train} $args"
+    nice -n 10 taskset -c "$1" ${TRAIN:-rlbr train} $args ${EXTRA:-} --out "$OUT" --resume --no-progress \
       >> "$log" 2>&1 || echo "$(date -u +%FT%TZ) core $1: FAILED ($log): $args"
   done
 }
