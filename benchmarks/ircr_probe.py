@@ -2,32 +2,25 @@
 
 `ircr` labels every step of bag B with R(B), so the steps of a bag cut short by a fall carry a
 low label: an immediate penalty for falling that exact per-step labels (oracle, rbt) only give
-through bootstrapping. Two methods, for `fixed:L` bags, separate that effect from the rest:
+through bootstrapping. `ircr-fill` is `ircr` without that effect, for `fixed:L` bags: each
+step carries the bag's rate scaled to the nominal length, L * R(B) / |B|, which is R(B) on
+every full bag, with the same running min-max normalisation. If the lead comes from the
+penalty, `ircr-fill` falls back to `uniform`'s level.
 
-- `ircr-fill`: `ircr` without the penalty. Each step carries the bag's rate scaled to the
-  nominal length, L * R(B) / |B|, which is R(B) on every full bag; same running min-max
-  normalisation. If the lead comes from the penalty, it falls back to `uniform`'s level.
-- `uniform-nominal`: `uniform` with the penalty. Each step carries R(B) / L instead of
-  R(B) / |B|, so a bag cut to a tenth of its length gives a tenth of the per-step label, as in
-  `ircr`. If the penalty is enough, it reaches `ircr`'s level (run it at `ircr`'s label scale,
-  `--sac.reward-scale 0.3`, beside `uniform` at the same scale).
-
-Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill|uniform-nominal
-(it registers both methods for this process only, then runs `rlbr train`).
+Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill
+(it registers the method for this process only, then runs `rlbr train`).
 """
 
 from __future__ import annotations
 
 import sys
 
-import numpy as np
 
 from rlbr.bags import parse_bags
 from rlbr.buffer import ranges
 from rlbr.cli import main
 from rlbr.methods import METHODS
 from rlbr.methods.ircr import IRCR
-from rlbr.methods.simple import Uniform, add_rewards
 
 
 def nominal_length(config) -> int:
@@ -54,18 +47,6 @@ class IRCRFill(IRCR):
         self.r_max = max(self.r_max, float(rate.max()))
 
 
-class UniformNominal(Uniform):
-    name = "uniform-nominal"
-
-    def __init__(self, config, obs_dim, act_dim):
-        super().__init__(config, obs_dim, act_dim)
-        self.nominal = nominal_length(config)
-
-    def label(self, buffer, bags, lo, hi):
-        idx, segment = buffer.bag_steps(bags.id)
-        add_rewards(buffer, idx, (bags.reward / self.nominal)[segment])
-
-
 if __name__ == "__main__":
-    METHODS.update({m.name: m for m in (IRCRFill, UniformNominal)})
+    METHODS[IRCRFill.name] = IRCRFill
     sys.exit(main(["train", *sys.argv[1:]]))
