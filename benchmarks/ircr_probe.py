@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import sys
 
-
 from rlbr.bags import parse_bags
 from rlbr.buffer import ranges
 from rlbr.cli import main
