@@ -16,17 +16,9 @@ from __future__ import annotations
 import sys
 
 from rlbr.bags import parse_bags
-from rlbr.buffer import ranges
 from rlbr.cli import main
 from rlbr.methods import METHODS
 from rlbr.methods.ircr import IRCR
-
-
-def nominal_length(config) -> int:
-    spec = parse_bags(config.bags)
-    if spec.kind != "fixed":
-        raise SystemExit(f"{config.method} needs fixed:L bags, got {config.bags!r}")
-    return spec.hi
 
 
 class IRCRFill(IRCR):
@@ -34,16 +26,15 @@ class IRCRFill(IRCR):
 
     def __init__(self, config, obs_dim, act_dim):
         super().__init__(config, obs_dim, act_dim)
-        self.nominal = nominal_length(config)
+        spec = parse_bags(config.bags)
+        if spec.kind != "fixed":
+            raise SystemExit(f"{config.method} needs fixed:L bags, got {config.bags!r}")
+        self.nominal = spec.hi
 
     def label(self, buffer, bags, lo, hi):
-        if len(bags.id) == 0:
-            return
+        """IRCR's labelling and running extrema, on each bag's rate scaled to the full length."""
         rate = self.nominal * bags.reward / (bags.end - bags.start + 1)
-        idx, segment = ranges(bags.start, bags.end - bags.start + 1)  # fixed bags never overlap
-        buffer.write_rewards(idx, rate[segment])
-        self.r_min = min(self.r_min, float(rate.min()))
-        self.r_max = max(self.r_max, float(rate.max()))
+        super().label(buffer, bags._replace(reward=rate), lo, hi)
 
 
 if __name__ == "__main__":
