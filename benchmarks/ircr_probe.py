@@ -5,20 +5,35 @@ low label: an immediate penalty for falling that exact per-step labels (oracle, 
 through bootstrapping. `ircr-fill` is `ircr` without that effect, for `fixed:L` bags: each
 step carries the bag's rate scaled to the nominal length, L * R(B) / |B|, which is R(B) on
 every full bag, with the same running min-max normalisation. If the lead comes from the
-penalty, `ircr-fill` falls back to `uniform`'s level.
+penalty, `ircr-fill` falls back to `uniform`'s level. (It did not: the lead is the normaliser's.)
 
-Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill
-(it registers the method for this process only, then runs `rlbr train`).
+`rbt-minmax` is `rbt` seen by SAC through that same map: (L r̂_t - m) / (M - m), with m and M the
+running extrema of L R(B) / |B| over every bag closed. On `fixed:L` it differs from `ircr-fill`
+only in r̂_t against the uniform share R(B) / |B|, so the two compare the redistributions under
+the normaliser that gives ircr its lead.
+
+Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill|rbt-minmax
+(it registers the methods for this process only, then runs `rlbr train`).
 """
 
 from __future__ import annotations
 
 import sys
 
+import numpy as np
+
 from rlbr.bags import parse_bags
 from rlbr.cli import main
 from rlbr.methods import METHODS
 from rlbr.methods.ircr import IRCR
+from rlbr.methods.rbt import RBT
+
+
+def nominal_length(config) -> int:
+    spec = parse_bags(config.bags)
+    if spec.kind != "fixed":
+        raise SystemExit(f"{config.method} needs fixed:L bags, got {config.bags!r}")
+    return spec.hi
 
 
 class IRCRFill(IRCR):
@@ -26,10 +41,7 @@ class IRCRFill(IRCR):
 
     def __init__(self, config, obs_dim, act_dim):
         super().__init__(config, obs_dim, act_dim)
-        spec = parse_bags(config.bags)
-        if spec.kind != "fixed":
-            raise SystemExit(f"{config.method} needs fixed:L bags, got {config.bags!r}")
-        self.nominal = spec.hi
+        self.nominal = nominal_length(config)
 
     def label(self, buffer, bags, lo, hi):
         """IRCR's labelling and running extrema, on each bag's rate scaled to the full length."""
@@ -37,6 +49,35 @@ class IRCRFill(IRCR):
         super().label(buffer, bags._replace(reward=rate), lo, hi)
 
 
+class RBTMinMax(RBT):
+    name = "rbt-minmax"
+
+    def __init__(self, config, obs_dim, act_dim):
+        super().__init__(config, obs_dim, act_dim)
+        self.nominal = nominal_length(config)
+        self.r_min, self.r_max = np.inf, -np.inf
+
+    def label(self, buffer, bags, lo, hi):
+        super().label(buffer, bags, lo, hi)
+        if len(bags.id):
+            rate = self.nominal * bags.reward / (bags.end - bags.start + 1)
+            self.r_min = min(self.r_min, float(rate.min()))
+            self.r_max = max(self.r_max, float(rate.max()))
+
+    def reward_affine(self):
+        """ircr-fill's map of a bag's scaled rate, applied to each step's r̂ times L."""
+        scale, shift = IRCR.reward_affine(self)
+        return (self.nominal * scale if np.isfinite(self.r_min) else 1.0), shift
+
+    def state_dict(self):
+        return {**super().state_dict(), "r_min": self.r_min, "r_max": self.r_max}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.r_min, self.r_max = float(state["r_min"]), float(state["r_max"])
+
+
 if __name__ == "__main__":
     METHODS[IRCRFill.name] = IRCRFill
+    METHODS[RBTMinMax.name] = RBTMinMax
     sys.exit(main(["train", *sys.argv[1:]]))
