@@ -10,9 +10,10 @@ penalty, `ircr-fill` falls back to `uniform`'s level. (It did not: the lead is t
 `rbt-minmax` is `rbt` seen by SAC through that same map: (L r̂_t - m) / (M - m), with m and M the
 running extrema of L R(B) / |B| over every bag closed. On `fixed:L` it differs from `ircr-fill`
 only in r̂_t against the uniform share R(B) / |B|, so the two compare the redistributions under
-the normaliser that gives ircr its lead.
+the normaliser that gives ircr its lead. `rbt-minmax-scale` keeps the map's moving scale and
+drops its shift -m / (M - m), to tell which of the two matters.
 
-Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill|rbt-minmax
+Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill|rbt-minmax[-scale]
 (it registers the methods for this process only, then runs `rlbr train`).
 """
 
@@ -51,6 +52,7 @@ class IRCRFill(IRCR):
 
 class RBTMinMax(RBT):
     name = "rbt-minmax"
+    shift = True
 
     def __init__(self, config, obs_dim, act_dim):
         super().__init__(config, obs_dim, act_dim)
@@ -66,8 +68,10 @@ class RBTMinMax(RBT):
 
     def reward_affine(self):
         """ircr-fill's map of a bag's scaled rate, applied to each step's r̂ times L."""
+        if not np.isfinite(self.r_min):
+            return 1.0, 0.0
         scale, shift = IRCR.reward_affine(self)
-        return (self.nominal * scale if np.isfinite(self.r_min) else 1.0), shift
+        return self.nominal * scale, shift if self.shift else 0.0
 
     def state_dict(self):
         return {**super().state_dict(), "r_min": self.r_min, "r_max": self.r_max}
@@ -77,7 +81,12 @@ class RBTMinMax(RBT):
         self.r_min, self.r_max = float(state["r_min"]), float(state["r_max"])
 
 
+class RBTMinMaxScale(RBTMinMax):
+    name = "rbt-minmax-scale"
+    shift = False
+
+
 if __name__ == "__main__":
-    METHODS[IRCRFill.name] = IRCRFill
-    METHODS[RBTMinMax.name] = RBTMinMax
+    for method in IRCRFill, RBTMinMax, RBTMinMaxScale:
+        METHODS[method.name] = method
     sys.exit(main(["train", *sys.argv[1:]]))
