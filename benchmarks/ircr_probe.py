@@ -7,14 +7,14 @@ step carries the bag's rate scaled to the nominal length, L * R(B) / |B|, which 
 every full bag, with the same running min-max normalisation. If the lead comes from the
 penalty, `ircr-fill` falls back to `uniform`'s level. (It did not: the lead is the normaliser's.)
 
-`rbt-minmax` is `rbt` seen by SAC through that same map: (L r̂_t - m) / (M - m), with m and M the
-running extrema of L R(B) / |B| over every bag closed. On `fixed:L` it differs from `ircr-fill`
-only in r̂_t against the uniform share R(B) / |B|, so the two compare the redistributions under
-the normaliser that gives ircr its lead. `rbt-minmax-scale` keeps the map's moving scale and
-drops its shift -m / (M - m), to tell which of the two matters.
+`rbt-minmax` and `oracle-minmax` are `rbt` and `oracle` seen by SAC through that same map:
+(L r_t - m) / (M - m), with r_t the step's label (r̂_t, or the true step reward) and m and M the
+running extrema of L R(B) / |B| over every bag closed. On `fixed:L` they differ from `ircr-fill`
+only in r_t against the uniform share R(B) / |B|, so they compare the redistributions under the
+normaliser that gives ircr its lead.
 
-Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method ircr-fill|rbt-minmax[-scale]
-(it registers the methods for this process only, then runs `rlbr train`).
+Usage: python benchmarks/ircr_probe.py RLBR_TRAIN_ARGS... --method M, M one of ircr-fill,
+rbt-minmax, oracle-minmax (it registers them for this process only, then runs `rlbr train`).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from rlbr.cli import main
 from rlbr.methods import METHODS
 from rlbr.methods.ircr import IRCR
 from rlbr.methods.rbt import RBT
+from rlbr.methods.simple import Oracle
 
 
 def nominal_length(config) -> int:
@@ -50,9 +51,9 @@ class IRCRFill(IRCR):
         super().label(buffer, bags._replace(reward=rate), lo, hi)
 
 
-class RBTMinMax(RBT):
-    name = "rbt-minmax"
-    shift = True
+class MinMaxMap:
+    """SAC sees a method's per-step labels through ircr-fill's map: (L r_t - m) / (M - m), with m
+    and M the running extrema of L R(B) / |B| over every bag closed."""
 
     def __init__(self, config, obs_dim, act_dim):
         super().__init__(config, obs_dim, act_dim)
@@ -67,11 +68,10 @@ class RBTMinMax(RBT):
             self.r_max = max(self.r_max, float(rate.max()))
 
     def reward_affine(self):
-        """ircr-fill's map of a bag's scaled rate, applied to each step's r̂ times L."""
         if not np.isfinite(self.r_min):
             return 1.0, 0.0
         scale, shift = IRCR.reward_affine(self)
-        return self.nominal * scale, shift if self.shift else 0.0
+        return self.nominal * scale, shift
 
     def state_dict(self):
         return {**super().state_dict(), "r_min": self.r_min, "r_max": self.r_max}
@@ -81,12 +81,15 @@ class RBTMinMax(RBT):
         self.r_min, self.r_max = float(state["r_min"]), float(state["r_max"])
 
 
-class RBTMinMaxScale(RBTMinMax):
-    name = "rbt-minmax-scale"
-    shift = False
+class RBTMinMax(MinMaxMap, RBT):
+    name = "rbt-minmax"
+
+
+class OracleMinMax(MinMaxMap, Oracle):
+    name = "oracle-minmax"
 
 
 if __name__ == "__main__":
-    for method in IRCRFill, RBTMinMax, RBTMinMaxScale:
+    for method in IRCRFill, RBTMinMax, OracleMinMax:
         METHODS[method.name] = method
     sys.exit(main(["train", *sys.argv[1:]]))
