@@ -38,6 +38,11 @@ def nominal_length(config) -> int:
     return spec.hi
 
 
+def scaled_rate(bags, nominal: int) -> np.ndarray:
+    """Each bag's reward per step times the nominal length: R(B) on every full bag."""
+    return nominal * bags.reward / (bags.end - bags.start + 1)
+
+
 class IRCRFill(IRCR):
     name = "ircr-fill"
 
@@ -47,8 +52,7 @@ class IRCRFill(IRCR):
 
     def label(self, buffer, bags, lo, hi):
         """IRCR's labelling and running extrema, on each bag's rate scaled to the full length."""
-        rate = self.nominal * bags.reward / (bags.end - bags.start + 1)
-        super().label(buffer, bags._replace(reward=rate), lo, hi)
+        super().label(buffer, bags._replace(reward=scaled_rate(bags, self.nominal)), lo, hi)
 
 
 class MinMaxMap:
@@ -63,14 +67,14 @@ class MinMaxMap:
     def label(self, buffer, bags, lo, hi):
         super().label(buffer, bags, lo, hi)
         if len(bags.id):
-            rate = self.nominal * bags.reward / (bags.end - bags.start + 1)
+            rate = scaled_rate(bags, self.nominal)
             self.r_min = min(self.r_min, float(rate.min()))
             self.r_max = max(self.r_max, float(rate.max()))
 
     def reward_affine(self):
         if not np.isfinite(self.r_min):
             return 1.0, 0.0
-        scale, shift = IRCR.reward_affine(self)
+        scale, shift = IRCR.reward_affine(self)  # IRCR's map of the same r_min and r_max
         return self.nominal * scale, shift
 
     def state_dict(self):
