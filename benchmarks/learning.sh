@@ -11,7 +11,7 @@
 # Hopper-v5 rbt 3 4"] [CORES="0 1"] [EXTRA="--hc.history gru"] bash benchmarks/learning.sh
 # (one worker per core of CORES; EXTRA is added to every run's flags: give such runs their own OUT,
 # since the run directories are named by env, bags, method and seed only; TRAIN replaces
-# `rlbr train`, e.g. TRAIN="python benchmarks/ircr_probe.py" for a method registered by a script)
+# `rlbr train`, e.g. TRAIN="python my_probe.py" for a method that a script registers)
 set -u
 OUT=${OUT:-runs/learning}
 JOBS=${JOBS:-$(for m in oracle sac uniform ircr rrd rbt hc lirpg shaping rnd; do

@@ -9,6 +9,7 @@ from rlbr.bags import cut_episode
 from rlbr.buffer import ReplayBuffer
 from rlbr.methods import make_method
 from rlbr.train.config import TrainConfig
+from resume_check import assert_resumes_exactly
 
 
 def filled(spec: str, lengths=(37, 52, 41), seed=0):
@@ -26,14 +27,14 @@ def filled(spec: str, lengths=(37, 52, 41), seed=0):
     return buffer
 
 
-def labelled(method: str, spec: str, chunks: int = 3):
-    """Label the buffer as the loop does: new bags in several calls, in id order."""
+def labelled(method: str, spec: str, chunks: int = 3, reward_norm: str = "none"):
+    """Hand the buffer's bags over as the loop does: new bags in several calls, in id order."""
     buffer = filled(spec)
-    m = make_method(TrainConfig(method=method, bags=spec), 3, 1)
+    m = make_method(TrainConfig(method=method, bags=spec, reward_norm=reward_norm), 3, 1)
     cuts = np.linspace(0, buffer.bags_total, chunks + 1).astype(int)
     steps = np.linspace(0, buffer.total, chunks + 1).astype(int)
     for i in range(chunks):
-        m.label(buffer, buffer.bags(cuts[i], cuts[i + 1]), steps[i], steps[i + 1])
+        m.receive(buffer, buffer.bags(cuts[i], cuts[i + 1]), steps[i], steps[i + 1])
     return buffer, m
 
 
@@ -92,3 +93,27 @@ def test_ircr_labels_and_normalises_as_the_authors():
     fresh = make_method(TrainConfig(method="ircr"), 3, 1)
     fresh.load_state_dict(state)
     assert fresh.reward_affine() == method.reward_affine()
+
+
+@pytest.mark.parametrize("method", ["oracle", "uniform"])
+def test_bag_rate_norm_maps_the_bag_rates_onto_0_1_and_keeps_the_labels(method):
+    """--reward-norm bag-rate changes only what SAC sees: the labels stay the method's, and the
+    map takes the lowest and highest R(B)/|B| received (in several calls) to 0 and 1."""
+    spec = "arbitrary:4-9:-3..3"
+    plain, _ = labelled(method, spec)
+    buffer, normed = labelled(method, spec, reward_norm="bag-rate")
+    np.testing.assert_array_equal(buffer.reward, plain.reward)
+    bags = buffer.bags()
+    rates = bags.reward / (bags.end - bags.start + 1)
+    scale, shift = normed.reward_affine()
+    assert (scale * rates + shift).min() == pytest.approx(0.0, abs=1e-6)
+    assert (scale * rates + shift).max() == pytest.approx(1.0, abs=1e-6)
+    assert labelled(method, spec)[1].reward_affine() == (1.0, 0.0)  # off by default
+    fresh = make_method(TrainConfig(method=method, reward_norm="bag-rate"), 3, 1)
+    assert fresh.reward_affine() == (1.0, 0.0)  # the identity until a bag closes
+
+
+def test_bag_rate_norm_resumes_exactly(tmp_path, monkeypatch):
+    """The map's extrema are in the checkpoint: a run stopped and resumed logs what a whole run
+    logs (without them the resumed map would start again from the bags after the stop)."""
+    assert_resumes_exactly(tmp_path, monkeypatch, method="uniform", reward_norm="bag-rate")

@@ -31,6 +31,7 @@ class Config:
     bags: str = "fixed:5"
     seed: int = 0
     rbt: RBTConfig = TINY
+    reward_norm: str = "none"
 
 
 def true_reward(obs, action):

@@ -34,10 +34,11 @@ class Config:
     update_every: int = 50
     updates_per_step: float = 1.0
     rrd: RRDConfig = TINY
+    reward_norm: str = "none"
 
 
-def make(seed=0, update_every=50, updates_per_step=1.0, config=TINY):
-    return RRD(Config(seed, update_every, updates_per_step, config), OBS, ACT)
+def make(seed=0, update_every=50, updates_per_step=1.0, config=TINY, reward_norm="none"):
+    return RRD(Config(seed, update_every, updates_per_step, config, reward_norm), OBS, ACT)
 
 
 def fill(episodes=40, length=50, spec="fixed:10", bag_scale=1.0, seed=0):
@@ -244,6 +245,26 @@ def test_sac_trains_on_r_hat_on_the_fly():
         assert float(metrics[name]) == pytest.approx(float(ref_metrics[name]), rel=1e-4, abs=1e-5)
     _, plain = sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled, mirror.capacity, 20)
     assert abs(float(plain["critic_loss"]) - float(metrics["critic_loss"])) > 1e-2
+
+
+def test_bag_rate_norm_maps_r_hat_as_sac_samples_it():
+    """With --reward-norm bag-rate, SAC sees (r̂ - m) / (M - m) for the extrema of R(B)/|B|."""
+    buf = fill(episodes=8)
+    method = make(reward_norm="bag-rate")
+    method.receive(buf, buf.bags(), 0, buf.settled)
+    method.update(buf, key(0), env_step=100)
+    bags = buf.bags()
+    rates = bags.reward / (bags.end - bags.start + 1)
+    scale, shift = method.reward_affine()
+    assert scale == pytest.approx(1 / np.ptp(rates)) and shift == pytest.approx(-rates.min() * scale)
+    mirror = DeviceMirror(buf)
+    agent = sac.SAC.create(key(1), OBS, ACT, SMALL_SAC)
+    ours, _ = method.update_agent(agent, mirror, buf, 20)
+    r_hat = rrd.predict_steps(method.learner, buf, np.arange(buf.capacity))
+    mapped = dict(mirror.arrays, reward=jnp.asarray(scale * r_hat + shift, jnp.float32))
+    reference, _ = sac.update(agent, mapped, mirror.oldest, mirror.settled, mirror.capacity, 20)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 # --------------------------------------------------------------------- checkpoints

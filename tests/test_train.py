@@ -175,6 +175,8 @@ def test_unknown_method_and_negative_steps_are_refused(tmp_path, capsys):
     assert "bag length must be >= 1" in _error_line(capsys)
     assert main(["train", *_flags(tmp_path), "--env", "NoSuchEnv-v0"]) == 2
     assert "unknown environment" in _error_line(capsys)
+    assert main(["train", *_flags(tmp_path), "--method", "ircr", "--reward-norm", "bag-rate"]) == 2
+    assert "--reward-norm bag-rate applies to methods that train SAC" in _error_line(capsys)
     assert not any(tmp_path.iterdir())  # nothing was created for refused input
 
 

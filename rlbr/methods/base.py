@@ -17,6 +17,32 @@ from rlbr.agents import sac
 from rlbr.buffer import BagTable, DeviceMirror, ReplayBuffer
 
 
+class RunningRange:
+    """Running extrema of a stream of values and the min-max map they define,
+    (x - low) / (high - low): IRCR's normaliser of R(B), and --reward-norm bag-rate's of R(B)/|B|."""
+
+    def __init__(self):
+        self.low, self.high = np.inf, -np.inf
+
+    def observe(self, values: np.ndarray) -> None:
+        if len(values):
+            self.low = min(self.low, float(values.min()))
+            self.high = max(self.high, float(values.max()))
+
+    def affine(self) -> tuple[float, float]:
+        """(scale, shift) of the map; the identity until a value arrives."""
+        if not np.isfinite(self.low):
+            return 1.0, 0.0
+        scale = 1.0 / max(self.high - self.low, 1e-8)
+        return scale, -self.low * scale
+
+    def state_dict(self) -> dict:
+        return {"r_min": self.low, "r_max": self.high}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.low, self.high = float(state["r_min"]), float(state["r_max"])
+
+
 class Method:
     name: ClassVar[str]
     metric_names: ClassVar[tuple[str, ...]] = sac.METRIC_NAMES
@@ -24,15 +50,25 @@ class Method:
     random_warmup: ClassVar[bool] = True
     """Whether the loop acts uniformly at random for its first `start_steps` steps and updates
     only after them (off-policy learners); an on-policy learner (LIRPG) acts on-policy from step 0."""
+    normalisable: ClassVar[bool] = True
+    """Whether --reward-norm applies: the agent is SAC on the method's per-step labels."""
 
     def __init__(self, config, obs_dim: int, act_dim: int):
         self.config = config
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.bag_rates = RunningRange()
+        """Extrema of R(B)/|B| over every bag received: the map of --reward-norm bag-rate."""
 
     # --- rewards -------------------------------------------------------------------------
     def attach(self, buffer: ReplayBuffer) -> None:
         """The loop's replay buffer, handed over when the loop creates or restores it: for
         methods whose acting reads the stored episode (HC's position in the interval)."""
+
+    def receive(self, buffer: ReplayBuffer, bags: BagTable, lo: int, hi: int) -> None:
+        """The loop's entry for the bags that just closed and the steps that just settled: label
+        them, and track the bag rates that --reward-norm bag-rate maps by."""
+        self.label(buffer, bags, lo, hi)
+        self.bag_rates.observe(bags.reward / (bags.end - bags.start + 1))
 
     def label(self, buffer: ReplayBuffer, bags: BagTable, lo: int, hi: int) -> None:
         """Write rewards for the bags that just closed and the steps that just settled
@@ -48,7 +84,11 @@ class Method:
         return None
 
     def reward_affine(self) -> tuple[float, float]:
-        """(scale, shift) applied to the reward column when SAC samples it."""
+        """(scale, shift) applied to the per-step label when SAC samples it. With --reward-norm
+        bag-rate it is (r - m) / (M - m), m and M the extrema of R(B)/|B|: ircr's min-max map,
+        brought to the per-step scale so that any redistribution can be seen through it."""
+        if self.config.reward_norm == "bag-rate":
+            return self.bag_rates.affine()
         return 1.0, 0.0
 
     # --- agent ---------------------------------------------------------------------------

@@ -377,6 +377,7 @@ class HC(BagEnd):
     `sac` (R(B) on the bag's last step) and keeps the interval columns beside the buffer."""
 
     name = "hc"
+    normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
     def __init__(self, config, obs_dim: int, act_dim: int):

@@ -11,15 +11,16 @@ from __future__ import annotations
 import numpy as np
 
 from rlbr.buffer import ranges
-from rlbr.methods.base import Method
+from rlbr.methods.base import Method, RunningRange
 
 
 class IRCR(Method):
     name = "ircr"
+    normalisable = False  # it has its own normaliser, of R(B)
 
     def __init__(self, config, obs_dim, act_dim):
         super().__init__(config, obs_dim, act_dim)
-        self.r_min, self.r_max = np.inf, -np.inf
+        self.bag_sums = RunningRange()
 
     def label(self, buffer, bags, lo, hi):
         if len(bags.id) == 0:
@@ -33,17 +34,13 @@ class IRCR(Method):
         first = np.maximum(bags.start, prev_end + 1)
         idx, segment = ranges(first, bags.end - first + 1)
         buffer.write_rewards(idx, bags.reward[segment])
-        self.r_min = min(self.r_min, float(bags.reward.min()))
-        self.r_max = max(self.r_max, float(bags.reward.max()))
+        self.bag_sums.observe(bags.reward)
 
     def reward_affine(self):
-        if not np.isfinite(self.r_min):
-            return 1.0, 0.0
-        scale = 1.0 / max(self.r_max - self.r_min, 1e-8)
-        return scale, -self.r_min * scale
+        return self.bag_sums.affine()
 
     def state_dict(self):
-        return {"r_min": self.r_min, "r_max": self.r_max}
+        return self.bag_sums.state_dict()
 
     def load_state_dict(self, state):
-        self.r_min, self.r_max = float(state["r_min"]), float(state["r_max"])
+        self.bag_sums.load_state_dict(state)

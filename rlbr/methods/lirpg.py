@@ -395,6 +395,7 @@ class LIRPG(BagEnd):
     (SAC's measure) is ignored: a PPO iteration's size is the rollout's."""
 
     name = "lirpg"
+    normalisable = False  # its agent is not SAC on per-step labels
     metric_names = METRICS
     random_warmup = False
 

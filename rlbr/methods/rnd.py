@@ -178,6 +178,7 @@ class RND(BagEnd):
     `config.seed`."""
 
     name = "rnd"
+    normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
     def __init__(self, config, obs_dim: int, act_dim: int):

@@ -159,17 +159,19 @@ def predict(learner: RRDLearner, obs: jax.Array, action: jax.Array,
 @functools.partial(jax.jit, static_argnames="num_updates")
 def update_sac(agent: sac.SAC, learner: RRDLearner, data: dict[str, jax.Array],
                oldest: int | jax.Array, settled: int | jax.Array, capacity: int | jax.Array,
-               num_updates: int) -> tuple[sac.SAC, dict[str, jax.Array]]:
+               num_updates: int, reward_scale: float | jax.Array = 1.0,
+               reward_shift: float | jax.Array = 0.0) -> tuple[sac.SAC, dict[str, jax.Array]]:
     """sac.update with the reward of every sampled batch replaced by r̂(s, a, s') of the frozen
-    reward model (stop-gradient): the same rows, keys and steps, so it equals sac.update on a
-    mirror whose reward column holds r̂. The mirror's reward column is never read."""
+    reward model (stop-gradient), seen as reward_scale * r̂ + reward_shift: the same rows, keys
+    and steps, so it equals sac.update on a mirror whose reward column holds r̂. The mirror's
+    reward column is never read."""
 
     def body(agent: sac.SAC, _):
         key, batch_key = jax.random.split(agent.key)
         batch = sac.sample_batch(batch_key, data, oldest, settled, capacity,
                                  agent.config.batch_size)
         reward = predict(learner, batch["obs"], batch["action"], batch["next_obs"])
-        batch["reward"] = jax.lax.stop_gradient(reward)
+        batch["reward"] = reward_scale * jax.lax.stop_gradient(reward) + reward_shift
         return sac.update_step(agent.replace(key=key), batch)
 
     agent, metrics = jax.lax.scan(body, agent, length=num_updates)
@@ -300,8 +302,9 @@ class RRD(Method):
         return predict_steps(self.learner, buffer, np.arange(lo, hi))
 
     def update_agent(self, agent, mirror, buffer, num_updates):
+        scale, shift = self.reward_affine()
         return update_sac(agent, self.learner, mirror.arrays, mirror.oldest, mirror.settled,
-                          mirror.capacity, num_updates)
+                          mirror.capacity, num_updates, reward_scale=scale, reward_shift=shift)
 
     def state_dict(self):
         return {"learner": serialization.to_state_dict(self.learner),

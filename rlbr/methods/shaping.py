@@ -261,6 +261,7 @@ class Shaping(Method):
     `config.seed`."""
 
     name = "shaping"
+    normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
     def __init__(self, config, obs_dim: int, act_dim: int):

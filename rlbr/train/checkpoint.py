@@ -43,7 +43,8 @@ def save(trainer) -> None:
     generation = previous + 1
     buffer_save = trainer.buffer.save(d / "buffer")
     state = {"agent": serialization.to_state_dict(jax.device_get(trainer.agent)),
-             "method": jax.device_get(trainer.method.state_dict())}
+             "method": jax.device_get(trainer.method.state_dict()),
+             "bag_rates": trainer.method.bag_rates.state_dict()}
     blob = serialization.msgpack_serialize(state)
     state_file = f"state-{generation}.msgpack"
     write_atomic(d / state_file, blob)
@@ -109,6 +110,8 @@ def restore(trainer) -> None:
         raise RlbrError(f"checkpoint {d}: buffer shapes do not match this run's environment")
 
     trainer.method.load_state_dict(state["method"])
+    if "bag_rates" in state:  # absent from checkpoints written before --reward-norm existed
+        trainer.method.bag_rates.load_state_dict(state["bag_rates"])
     trainer.agent = agent
     trainer.buffer, trainer.mirror = buffer, DeviceMirror(buffer)
     for name in ("step", "episode", "episode_start", "label_cursor", "bag_cursor", "last_eval"):

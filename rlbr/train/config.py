@@ -29,6 +29,10 @@ class TrainConfig:
     """Bag protocol (dense, fixed:L, traj, range:LO-HI, arbitrary:LO-HI:GLO..GHI, short, long, narrow, broad)."""
     method: str = "uniform"
     """Reward redistribution method (see `rlbr.methods.METHODS`)."""
+    reward_norm: typing.Literal["none", "bag-rate"] = "none"
+    """none, or bag-rate: SAC sees each per-step label r as (r - m) / (M - m), with m and M the
+    running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
+    for the methods whose agent is SAC on per-step labels."""
     seed: int = 0
     steps: int = 20_000
     """Environment steps of the whole run."""

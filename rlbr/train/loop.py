@@ -59,6 +59,10 @@ def validate(config: TrainConfig) -> None:
             raise RlbrError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
     if config.start_steps < 0 or config.updates_per_step < 0:
         raise RlbrError("--start-steps and --updates-per-step must not be negative")
+    if config.reward_norm != "none" and not METHODS[config.method].normalisable:
+        takers = ", ".join(name for name, m in METHODS.items() if m.normalisable)
+        raise RlbrError(f"--reward-norm {config.reward_norm} applies to methods that train SAC on "
+                        f"per-step labels ({takers}), not {config.method}")
     make_env(config.env, bags=config.bags).close()  # unknown env ids, bad specs, discrete actions
 
 
@@ -194,7 +198,7 @@ class Trainer:
         b = self.buffer
         bags = b.bags(max(self.bag_cursor, b.oldest_bag), b.bags_total)
         lo = max(self.label_cursor, b.oldest)
-        self.method.label(b, bags, lo, b.settled)
+        self.method.receive(b, bags, lo, b.settled)
         self.bag_cursor, self.label_cursor = b.bags_total, b.settled
 
     def _update(self) -> None:
