@@ -111,14 +111,15 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the DMC models' deprecation warnings to ./MUJOCO_LOG.TXT
     expected = {"table-a": 4 * 2 * 6 * 6, "table-b": 2 * 7 * 6, "table-c": 4 * 2 * 6 * 3,
                 "fixed-length": 8 * 7 * 7 * 6, "ablation": 4 * 4 * 6, "sensitivity": 3 * 3 * 3,
-                "case-study": 1, "sparse-baselines": 2 * 4 * 6, "cpu-example": 2 * 2 * 4 * 2}
+                "case-study": 1, "sparse-baselines": 2 * 4 * 6, "cpu-example": 2 * 2 * 4 * 2,
+                "reward-norm": 4 * 5 * 2}
     specs = sorted((REPO / "experiments").glob("*.yaml"))
     assert {p.stem for p in specs} == set(expected)
     for path in specs:
         sweep = load_sweep(path, tmp_path)
         assert len(sweep.runs) == expected[path.stem], path
         assert {r.config.method for r in sweep.runs} <= set(METHODS)
-        if path.stem != "cpu-example":
+        if path.stem not in ("cpu-example", "reward-norm"):  # sized for a CPU
             assert {r.config.steps for r in sweep.runs} == {1_000_000}
             assert {r.config.profile for r in sweep.runs} == {"paper"}
 
@@ -148,6 +149,8 @@ BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps
      "given twice"),
     (BASE + "overrides:\n  eval_every: 0\n", "6: overrides", "--eval-every must be positive"),
     (BASE + "vary:\n  sac.gamma: [0.9, 0.9]\n", "7: vary.sac.gamma", "listed twice"),
+    (BASE.replace("[uniform]", "[uniform, ircr]") + "vary:\n  reward_norm: [none, bag-rate]\n",
+     "3: methods", "--reward-norm bag-rate applies to methods that train SAC"),
     (BASE + "slurm:\n  partitionn: gpu\n", "7: slurm.partitionn", "unknown field"),
     (BASE + "envs: [Pendulum-v1\n", "7: ", "not valid YAML"),
 ])

@@ -251,7 +251,7 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
     from rlbr.bags import parse_bags
     from rlbr.envs import make_env
     from rlbr.methods import METHODS
-    from rlbr.train.loop import validate
+    from rlbr.train.loop import check_reward_norm, validate
 
     doc = _Doc(Path(spec))
     top = doc.mapping(doc.root, "")
@@ -351,6 +351,11 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         except RlbrError as e:
             raise RlbrError(f"{doc.path}:{settings_line.start_mark.line + 1}: "
                             f"{settings_line.value}: {e}") from None
+        for method, node in methods:
+            try:
+                check_reward_norm(config.reward_norm, method)
+            except RlbrError as e:
+                raise doc.error(node, "methods", str(e)) from None
         for (env, _), (bag, _), (method, _), (seed, _) in itertools.product(envs, bags, methods, seeds):
             runs.append(Run(dataclasses.replace(
                 config, env=env, bags=bag, method=method, seed=seed,

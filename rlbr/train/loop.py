@@ -47,6 +47,16 @@ def episode_seed(seed: int, stream: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, stream, index]).generate_state(1)[0])
 
 
+def check_reward_norm(reward_norm: str, method: str) -> None:
+    """--reward-norm maps per-step labels for SAC; refuse it for methods without them."""
+    from rlbr.methods import METHODS
+
+    if reward_norm != "none" and not METHODS[method].normalisable:
+        takers = ", ".join(name for name, m in METHODS.items() if m.normalisable)
+        raise RlbrError(f"--reward-norm {reward_norm} applies to methods that train SAC on "
+                        f"per-step labels ({takers}), not {method}")
+
+
 def validate(config: TrainConfig) -> None:
     """Refuse bad input before anything is created on disk."""
     from rlbr.methods import METHODS
@@ -59,10 +69,7 @@ def validate(config: TrainConfig) -> None:
             raise RlbrError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
     if config.start_steps < 0 or config.updates_per_step < 0:
         raise RlbrError("--start-steps and --updates-per-step must not be negative")
-    if config.reward_norm != "none" and not METHODS[config.method].normalisable:
-        takers = ", ".join(name for name, m in METHODS.items() if m.normalisable)
-        raise RlbrError(f"--reward-norm {config.reward_norm} applies to methods that train SAC on "
-                        f"per-step labels ({takers}), not {config.method}")
+    check_reward_norm(config.reward_norm, config.method)
     make_env(config.env, bags=config.bags).close()  # unknown env ids, bad specs, discrete actions
 
 
