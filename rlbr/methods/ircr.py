@@ -1,7 +1,8 @@
 """IRCR as the RLBR authors adapted it to bags (methods.md §7.1, option (a)).
 
 Every step of bag B carries R(B), the bag's sum; SAC sees it min-max normalised,
-(R(B) - R_min) / (R_max - R_min), with running extrema over every bag generated so far. Gap
+(R(B) - R_min) / (R_max - R_min), with running extrema over every bag generated so far (the
+RunningRange that --reward-norm bag-rate keeps of R(B)/|B| for the other methods). Gap
 steps carry 0 before normalisation (as in the authors' code); a step in two overlapping bags keeps
 the label of the earlier bag.
 """
