@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rlbr.agents import sac
 from rlbr.bags import cut_episode
-from rlbr.buffer import ReplayBuffer
+from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.methods import make_method
 from rlbr.train.config import TrainConfig
 from resume_check import assert_resumes_exactly
@@ -30,7 +33,9 @@ def filled(spec: str, lengths=(37, 52, 41), seed=0):
 def labelled(method: str, spec: str, chunks: int = 3, reward_norm: str = "none"):
     """Hand the buffer's bags over as the loop does: new bags in several calls, in id order."""
     buffer = filled(spec)
-    m = make_method(TrainConfig(method=method, bags=spec, reward_norm=reward_norm), 3, 1)
+    config = TrainConfig(method=method, bags=spec, reward_norm=reward_norm,
+                         sac=sac.SACConfig(hidden_dims=(32, 32), batch_size=32))
+    m = make_method(config, 3, 1)
     cuts = np.linspace(0, buffer.bags_total, chunks + 1).astype(int)
     steps = np.linspace(0, buffer.total, chunks + 1).astype(int)
     for i in range(chunks):
@@ -111,6 +116,23 @@ def test_bag_rate_norm_maps_the_bag_rates_onto_0_1_and_keeps_the_labels(method):
     assert labelled(method, spec)[1].reward_affine() == (1.0, 0.0)  # off by default
     fresh = make_method(TrainConfig(method=method, reward_norm="bag-rate"), 3, 1)
     assert fresh.reward_affine() == (1.0, 0.0)  # the identity until a bag closes
+
+
+def test_bag_rate_norm_is_what_sac_trains_on():
+    """The agent's update samples the mapped labels: it equals sac.update on a reward column
+    that holds them, and differs from the update on the raw labels."""
+    buffer, method = labelled("uniform", "range:3-15", reward_norm="bag-rate")
+    scale, shift = method.reward_affine()
+    assert (scale, shift) != (1.0, 0.0)
+    mirror = DeviceMirror(buffer)
+    agent = method.create_agent(jax.random.PRNGKey(0))
+    ours, metrics = method.update_agent(agent, mirror, buffer, 10)
+    mapped = dict(mirror.arrays, reward=jnp.float32(scale) * mirror.reward + jnp.float32(shift))
+    reference, _ = sac.update(agent, mapped, mirror.oldest, mirror.settled, mirror.capacity, 10)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    _, raw = sac.update(agent, mirror.arrays, mirror.oldest, mirror.settled, mirror.capacity, 10)
+    assert abs(float(raw["critic_loss"]) - float(metrics["critic_loss"])) > 1e-3
 
 
 def test_bag_rate_norm_resumes_exactly(tmp_path, monkeypatch):
