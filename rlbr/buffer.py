@@ -47,6 +47,16 @@ class BagTable(NamedTuple):
     end: np.ndarray
     reward: np.ndarray
 
+    @property
+    def length(self) -> np.ndarray:
+        """|B|, the steps of each bag."""
+        return self.end - self.start + 1
+
+    @property
+    def rate(self) -> np.ndarray:
+        """R(B)/|B|, each bag's reward per step: the uniform share."""
+        return self.reward / self.length
+
 
 @dataclasses.dataclass(frozen=True)
 class Windows:

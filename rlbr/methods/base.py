@@ -68,7 +68,7 @@ class Method:
         """The loop's entry for the bags that just closed and the steps that just settled: label
         them, and track the bag rates that --reward-norm bag-rate maps by."""
         self.label(buffer, bags, lo, hi)
-        self.bag_rates.observe(bags.reward / (bags.end - bags.start + 1))
+        self.bag_rates.observe(bags.rate)
 
     def label(self, buffer: ReplayBuffer, bags: BagTable, lo: int, hi: int) -> None:
         """Write rewards for the bags that just closed and the steps that just settled

@@ -214,7 +214,7 @@ def sample_bags(buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
                 shape: tuple[int, ...], k: int, length_weighted: bool) -> dict[str, np.ndarray]:
     """Bags of `table` (settled ones) drawn i.i.d. into `shape`, with K steps each: obs, action,
     next_obs (*shape, K, dim), target R(B)/|B| and var_coef (*shape). Only bag rewards enter."""
-    length = table.end - table.start + 1
+    length = table.length
     size = int(np.prod(shape))
     if length_weighted:
         pick = np.searchsorted(np.cumsum(length), rng.integers(0, length.sum(), size), "right")

@@ -288,7 +288,7 @@ class Shaping(Method):
             self.longest = max(self.longest, int(buffer.step[new].max()) + 1)
         np.add.at(self.rewards[:, 0], buffer.rows(bags.end), bags.reward)
         idx, segment = buffer.bag_steps(bags.id)
-        share = (bags.reward / (bags.end - bags.start + 1)).astype(np.float32)
+        share = bags.rate.astype(np.float32)
         np.add.at(self.rewards[:, 1], buffer.rows(idx), share[segment])
         first = min(self.seen, int(bags.start.min())) if len(bags.id) else self.seen
         dlo, dhi = self.dirty

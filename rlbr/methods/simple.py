@@ -41,4 +41,4 @@ class Uniform(Method):
 
     def label(self, buffer, bags, lo, hi):
         idx, segment = buffer.bag_steps(bags.id)
-        add_rewards(buffer, idx, (bags.reward / (bags.end - bags.start + 1))[segment])
+        add_rewards(buffer, idx, bags.rate[segment])
