@@ -101,8 +101,10 @@ class RBTConfig:
     0.998 at fixed:25, fixed:100 and whole episodes (linear anchor 0.985, 0.984, 0.983; default
     rbt 0.988, 0.982, 0.970 after 20k, 40k, 18k steps); Hopper's reward is linear in these
     inputs and the flag, so the solve does most of that. Without the solve: 0.971 after 4000
-    steps at fixed:100. Returns did not follow: five Hopper runs with both options (r̂ r 0.99+)
-    ended below the default's on the same seeds (benchmarks/results/learning)."""
+    steps at fixed:100. Returns are those of SAC on the true reward: at SAC's reward scale 1
+    three Hopper runs (r̂ r 0.999 online) ended below the default's on the same seeds (p =
+    0.023), as `oracle` trails the smoothed labels there; under `--reward-norm bag-rate` five
+    were level with the default and oracle (benchmarks/results/learning)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
