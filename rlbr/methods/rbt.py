@@ -564,7 +564,7 @@ class RBT(Uniform):
         settled = table.end < buffer.settled
         if not settled.any():
             return False
-        longest = int((table.end - table.start)[settled].max()) + 1
+        longest = int(table.length[settled].max())
         if longest > c.max_episode_steps:
             raise RlbrError(f"rbt: a bag of {longest} steps is longer than the longest window, "
                             f"max_episode_steps = {c.max_episode_steps}; raise it")
