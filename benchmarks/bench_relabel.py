@@ -12,7 +12,7 @@ full relabel (a round is `train_steps` such steps); `--micro-batches 8` slices e
 (rbt.micro_batches), without which that step asks for 18.5 GB.
 
     python benchmarks/bench_relabel.py [--capacity 1000000] [--repeats 3] [--profile paper]
-        [--micro-batches 8] [--step-inputs]
+        [--micro-batches 8] [--step-inputs] [--relabel-batch 64]
 """
 
 import argparse
@@ -49,6 +49,7 @@ def main() -> None:
     parser.add_argument("--profile", choices=("default", "paper"), default="default")
     parser.add_argument("--micro-batches", type=int, default=1, help="rbt.micro_batches")
     parser.add_argument("--step-inputs", action="store_true", help="rbt.step_inputs")
+    parser.add_argument("--relabel-batch", type=int, help="rbt.relabel_batch (default: the profile's)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(args.capacity, OBS, ACT)
@@ -56,7 +57,8 @@ def main() -> None:
         add_steps(buf, rng, 100_000)
     config = apply_profile(TrainConfig(), args.profile)
     rbt = dataclasses.replace(config.rbt, micro_batches=args.micro_batches,
-                              step_inputs=args.step_inputs)
+                              step_inputs=args.step_inputs,
+                              relabel_batch=args.relabel_batch or config.rbt.relabel_batch)
     config = dataclasses.replace(config, bags="fixed:100", rbt=rbt)
     c = config.rbt
     method = RBT(config, OBS, ACT)
@@ -65,6 +67,7 @@ def main() -> None:
 
     per = "" if args.profile == "paper" else f", per {c.train_every} env steps"
     print(f"RBT {args.profile} ({c.layers}x{c.width}, window {method.window}, "
+          f"{c.relabel_batch} windows per relabel pass, "
           f"{c.micro_batches} micro-batches) on a {buf.size:,}-step buffer{per} "
           f"(best of {args.repeats}):", flush=True)
 

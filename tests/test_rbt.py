@@ -401,9 +401,11 @@ def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkey
     idx = np.concatenate(written)
     assert n == len(idx) == buf.settled - buf.oldest
     np.testing.assert_array_equal(np.sort(idx), np.arange(buf.oldest, buf.settled))
-    real = sum(int(m.any(axis=1).sum()) for m in calls)
-    assert real == len(windows.index) and len(calls) == -(-len(windows.index) // 8)
-    assert all(m.shape == (8, W) for m in calls)
+    real = [int(m.any(axis=1).sum()) for m in calls]
+    assert sum(real) == len(windows.index) and len(calls) == -(-len(windows.index) // 8)
+    # full chunks of 8; the last padded only to the next power of two (bounded compilations)
+    assert [m.shape for m in calls] == [(8, W)] * (len(calls) - 1) + [
+        (1 << (real[-1] - 1).bit_length(), W)]
 
 
 def test_label_is_uniform_until_trained_then_the_model():

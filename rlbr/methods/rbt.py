@@ -187,8 +187,11 @@ class RBTConfig:
     refresh_steps: int | None = 10_000
     """Live settled steps the rolling refresh relabels per round (None: all of them, as [C]).
     10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100."""
-    relabel_batch: int = 64
-    """Windows per forward pass when relabelling (64 ran 20% faster than 256 on this CPU)."""
+    relabel_batch: int = 8
+    """Windows per forward pass when relabelling and solving the readout. On this CPU small
+    batches run faster per window (fixed:100 windows, both cores busy: 1000 windows relabelled
+    in 2.86 s at 8, 2.86 s at 16, 4.15 s at 64; readout sums 2.80, 3.18, 4.92 s); the paper
+    profile, meant for a GPU, keeps 64."""
     micro_batches: int = 1
     """Each gradient step's windows go through the model in this many sequential slices whose
     gradients add up to the whole batch's (ours): activation memory falls n-fold. On this CPU the
@@ -199,14 +202,15 @@ class RBTConfig:
 PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
-    self_bias=0.0, time_embedding=True, least_squares_readout=False,
+    self_bias=0.0, time_embedding=True, least_squares_readout=False, relabel_batch=64,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to
 1e-4), 500-step training windows. "100 pre-training iterations, then 10 after each new
 trajectory" and "10,000 total gradient steps" agree when an iteration is one gradient step and a
 trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
-1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C]."""
+1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C], 64
+windows per forward pass (a size for a GPU)."""
 
 BATCH_FIELDS = ("obs", "action", "next_obs", "terminated", "timestep", "mask", "segment",
                 "bag_lo", "bag_hi", "bag_reward", "bag_mask")
@@ -379,18 +383,20 @@ def predict(learner: RBTLearner, batch: dict) -> jax.Array:
 
 def _window_chunks(windows: Windows, batch: int, whole: bool = False):
     """(slice, padded fields) for `batch` windows at a time; the last chunk is padded with empty
-    windows to a power of two (>= 8) to bound compilations, or with `whole` to `batch` (one
-    compilation, for passes over many windows, where a part-empty chunk costs little)."""
+    windows to a power of two to bound compilations (a new bag is labelled with one window), or
+    with `whole` to `batch` (one compilation, for passes over many windows, where a part-empty
+    chunk costs little)."""
     n = len(windows.index)
     for start in range(0, n, batch):
         m = min(batch, n - start)
-        size = batch if whole else min(batch, max(8, 1 << (m - 1).bit_length()))
+        size = batch if whole else min(batch, 1 << (m - 1).bit_length())
         part = slice(start, start + m)
         pad = lambda x: np.concatenate([x, np.zeros((size - m, *x.shape[1:]), x.dtype)])
         yield part, {f: pad(getattr(windows, f)[part]) for f in BATCH_FIELDS}
 
 
-def predict_windows(learner: RBTLearner, windows: Windows, batch: int = 64) -> np.ndarray:
+def predict_windows(learner: RBTLearner, windows: Windows,
+                    batch: int = RBTConfig.relabel_batch) -> np.ndarray:
     """r̂ (B, W) of any number of windows, one forward pass per window, `batch` windows per
     call."""
     out = np.zeros(windows.mask.shape, np.float32)
@@ -439,7 +445,8 @@ def ridge_solve(phi: np.ndarray, target: np.ndarray, weight: np.ndarray,
     return _ridge(*_normal_equations(phi, target, weight), ridge)
 
 
-def solve_readout(learner: RBTLearner, windows: Windows, batch: int = 64) -> RBTLearner:
+def solve_readout(learner: RBTLearner, windows: Windows,
+                  batch: int = RBTConfig.relabel_batch) -> RBTLearner:
     """The learner with r̂'s last affine map set to the ridge least-squares minimum of its bag
     loss over the target bags of `windows` (RBTConfig.least_squares_readout)."""
     c = learner.config
@@ -457,7 +464,7 @@ def solve_readout(learner: RBTLearner, windows: Windows, batch: int = 64) -> RBT
 
 
 def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
-            batch: int = 64) -> int:
+            batch: int = RBTConfig.relabel_batch) -> int:
     """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
     pass per tiled window; returns the number of steps written."""
     windows, output = buffer.tile_windows(lo, hi, length)
