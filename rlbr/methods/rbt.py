@@ -189,9 +189,9 @@ class RBTConfig:
     10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100."""
     relabel_batch: int = 8
     """Windows per forward pass when relabelling and solving the readout. On this CPU small
-    batches run faster per window (fixed:100 windows, both cores busy: 1000 windows relabelled
-    in 2.86 s at 8, 2.86 s at 16, 4.15 s at 64; readout sums 2.80, 3.18, 4.92 s); the paper
-    profile, meant for a GPU, keeps 64."""
+    batches run faster per window: at a 200k-step buffer of fixed:100 bags, both cores busy,
+    a 10,000-step refresh took 276 ms at 8 against 640 ms at 64, a readout solve 3.0 s against
+    4.7 s (benchmarks/results/speed). The paper profile, meant for a GPU, keeps 64."""
     micro_batches: int = 1
     """Each gradient step's windows go through the model in this many sequential slices whose
     gradients add up to the whole batch's (ours): activation memory falls n-fold. On this CPU the
