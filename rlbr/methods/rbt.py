@@ -480,7 +480,7 @@ def uniform_share(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
     table = buffer.bags()
     near = (table.end >= lo) & (table.start < hi)
     steps, segment = buffer.bag_steps(table.id[near])
-    share = (table.reward[near] / (table.end[near] - table.start[near] + 1))[segment]
+    share = table.rate[near][segment]
     inside = (steps >= lo) & (steps < hi)
     total = np.zeros(hi - lo)
     np.add.at(total, steps[inside] - lo, share[inside])
@@ -524,7 +524,7 @@ class RBT(Uniform):
     def label(self, buffer, bags, lo, hi):
         if not self.trained:
             return super().label(buffer, bags, lo, hi)
-        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
+        self._relabel(buffer, lo, hi)
 
     def update(self, buffer, key, env_step):
         c = self.rbt
