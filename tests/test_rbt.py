@@ -408,6 +408,25 @@ def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkey
         (1 << (real[-1] - 1).bit_length(), W)]
 
 
+def test_windows_per_pass_change_no_label_and_no_readout(trained):
+    """relabel_batch sets only how many windows go through the model at once: the labels it
+    writes and the readout it solves are the same at 1, 8 and 64 (the report merges runs that
+    differ only in it)."""
+    method, buf, _ = trained
+    windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
+    assert len(windows.index) > 64  # several full passes at 8, a part-empty one at 64
+    labels, readouts = [], []
+    for batch in (1, 8, 64):
+        copied = copy.deepcopy(buf)
+        rbt.relabel(method.learner, copied, copied.oldest, copied.settled, W, batch=batch)
+        labels.append(copied.reward[copied.rows(np.arange(copied.oldest, copied.settled))])
+        solved = rbt.solve_readout(method.learner, windows, batch)
+        readouts.append(rbt.predict_windows(solved, windows, batch))
+    for other in (1, 2):
+        np.testing.assert_allclose(labels[other], labels[0], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(readouts[other], readouts[0], rtol=1e-4, atol=1e-4)
+
+
 def test_label_is_uniform_until_trained_then_the_model():
     buf = fill(ReplayBuffer(1000, OBS, ACT), 8, 20)
     method = make()

@@ -137,6 +137,18 @@ def test_settings_that_differ_get_their_own_columns(tmp_path):
     assert not table.cells[row, "sac"].bold
 
 
+def test_settings_of_how_a_run_computes_share_a_column(tmp_path):
+    """Windows per relabelling pass, gradient micro-batches and the checkpoint interval do not
+    change what a run computes, so they do not split a method's column; its learning rate does."""
+    root = tmp_path / "runs"
+    how = [{"rbt": {"relabel_batch": 64, "micro_batches": 1}, "checkpoint_every": 20_000},
+           {"rbt": {"relabel_batch": 8, "micro_batches": 2}, "checkpoint_every": 5_000}]
+    for seed in range(2):
+        make_run(root / "a", "Hopper-v5", "fixed:100", "rbt", seed, 1.0, **how[seed])
+        make_run(root / "b", "Hopper-v5", "fixed:100", "rbt", seed, 2.0, rbt={"lr": 1e-3})
+    assert make_table(gather(root)).columns == ["rbt (rbt.lr=0.0003)", "rbt (rbt.lr=0.001)"]
+
+
 def test_runs_linked_in_from_elsewhere_are_gathered_once(tmp_path):
     """Runs kept in two places, linked into one tree; a link back up the tree is no cycle."""
     for seed in range(2):

@@ -38,6 +38,10 @@ from rlbr.train.config import TrainConfig, from_dict, saved_fields, uses_section
 ALPHA = 0.05
 GRID = ("env", "bags", "method", "seed")
 NOT_SETTINGS = (*GRID, "out", "resume", "no_progress")
+HOW_NOT_WHAT = ("checkpoint_every", "rbt.relabel_batch", "rbt.micro_batches")
+"""Settings that change how a run computes, not what it computes (resume equals an uninterrupted
+run; windows per forward pass; gradient slices that add up to the whole batch's): runs that differ
+only in them share a column."""
 PAPER_ORDER = ("oracle", "sac", "uniform", "ircr", "rrd", "lirpg", "hc", "shaping", "rnd", "rbt",
                "rbt-nobidir", "rbt-nostate", "rbt-none")
 """Column order when no sweep manifest gives one."""
@@ -129,7 +133,7 @@ def gather(root: Path) -> list[RunRecord]:
 def _settings(config: dict) -> dict:
     """The run's settings, flattened: fields added to TrainConfig after the run was made count
     as their defaults or as config.saved_fields says (the latter also where the config no
-    longer parses), and other methods' config sections are left out."""
+    longer parses); other methods' config sections and HOW_NOT_WHAT are left out."""
     config = saved_fields(config)
     with contextlib.suppress(RlbrError, TypeError):
         config = dataclasses.asdict(from_dict(TrainConfig, config))
@@ -141,7 +145,7 @@ def _settings(config: dict) -> dict:
         for key, value in data.items():
             if isinstance(value, dict):
                 stack.append((f"{prefix}{key}.", value))
-            else:
+            elif prefix + key not in HOW_NOT_WHAT:
                 flat[prefix + key] = json.dumps(value)
     return flat
 
