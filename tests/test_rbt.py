@@ -493,6 +493,25 @@ def test_schedule_and_state_dict_round_trip(trained):
     assert restored.refresh_cursor == method.refresh_cursor
 
 
+def test_the_refresh_sweeps_the_whole_buffer_while_new_steps_settle(trained, monkeypatch):
+    """With 100 new steps settling every round, the rolling refresh (2000 steps a round, from
+    step 4000 of 8000) reaches the newest step and starts again at the oldest: within five
+    rounds every step that was live at the start is relabelled by the refresh."""
+    method, buf, _ = trained
+    method, buf = copy.deepcopy(method), copy.deepcopy(buf)
+    assert (method.refresh_cursor, buf.oldest, buf.settled) == (4000, 0, 8000)
+    relabelled, relabel = [], method._relabel  # a round: label, the new steps again, refresh
+    monkeypatch.setattr(method, "_relabel",
+                        lambda buffer, lo, hi: (relabelled.append((lo, hi)), relabel(buffer, lo, hi)))
+    for k in range(5):
+        lo, first_bag = buf.settled, buf.bags_total
+        fill(buf, 5, 20, seed=20 + k)
+        method.label(buf, buf.bags(first_bag), lo, buf.settled)
+        method.update(buf, jax.random.PRNGKey(k), 1300 + k * TINY.train_every)
+    assert relabelled[2::3] == [(4000, 6000), (6000, 8000), (8000, 8300), (0, 2000), (2000, 4000)]
+    assert method.refresh_cursor == 4000
+
+
 @pytest.mark.parametrize("cls", [RBTNone, *(pytest.param(c, marks=pytest.mark.slow)
                                            for c in (RBTNoBidir, RBTNoState))], ids=lambda c: c.name)
 def test_ablations_train_end_to_end(cls):

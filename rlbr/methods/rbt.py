@@ -617,15 +617,16 @@ class RBT(Uniform):
         relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
 
     def _refresh(self, buffer: ReplayBuffer) -> None:
-        """Relabel the next `refresh_steps` live settled steps (all of them when None); the sweep
-        restarts at the oldest step."""
+        """Relabel the next `refresh_steps` live settled steps (all of them when None); a sweep
+        that reaches the newest settled step restarts at the oldest in the next round. (Waiting
+        for the cursor to pass `settled` instead never restarts it: every round settles new
+        steps, so the sweep, once caught up, relabelled only those, and old labels were never
+        refreshed again, with None too.)"""
         n = buffer.size if self.rbt.refresh_steps is None else self.rbt.refresh_steps
         lo = max(self.refresh_cursor, buffer.oldest)
-        if lo >= buffer.settled:
-            lo = buffer.oldest
         hi = min(lo + n, buffer.settled)
         self._relabel(buffer, lo, hi)
-        self.refresh_cursor = hi
+        self.refresh_cursor = hi if hi < buffer.settled else buffer.oldest
 
     def state_dict(self):
         return {"learner": serialization.to_state_dict(self.learner), "window": self.window,
