@@ -620,10 +620,8 @@ class RBT(Uniform):
 
     def _refresh(self, buffer: ReplayBuffer) -> None:
         """Relabel the next `refresh_steps` live settled steps (all of them when None); a sweep
-        that reaches the newest settled step restarts at the oldest in the next round. (Waiting
-        for the cursor to pass `settled` instead never restarts it: every round settles new
-        steps, so the sweep, once caught up, relabelled only those, and old labels were never
-        refreshed again, with None too.)"""
+        that reaches the newest settled step restarts at the oldest in the next round, since
+        every round settles new steps and a cursor waiting to pass `settled` never would."""
         n = buffer.size if self.rbt.refresh_steps is None else self.rbt.refresh_steps
         lo = max(self.refresh_cursor, buffer.oldest)
         hi = min(lo + n, buffer.settled)
