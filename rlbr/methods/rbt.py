@@ -186,9 +186,7 @@ class RBTConfig:
     quarter its batch."""
     refresh_steps: int | None = 10_000
     """Live settled steps the rolling refresh relabels per round (None: all of them, as [C]).
-    10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100.
-    Before ec3a886 the sweep stopped once it had caught up with the newest step, so the rbt
-    learning runs in benchmarks/results/learning made before then ran without it."""
+    10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100."""
     relabel_batch: int = 8
     """Windows per forward pass when relabelling and solving the readout. On this CPU small
     batches run faster per window: at a 200k-step buffer of fixed:100 bags, both cores busy,
