@@ -12,7 +12,7 @@ full relabel (a round is `train_steps` such steps); `--micro-batches 8` slices e
 (rbt.micro_batches), without which that step asks for 18.5 GB.
 
     python benchmarks/bench_relabel.py [--capacity 1000000] [--repeats 3] [--profile paper]
-        [--micro-batches 8] [--step-inputs] [--relabel-batch 64]
+        [--micro-batches 8] [--no-step-inputs] [--relabel-batch 64]
 """
 
 import argparse
@@ -48,7 +48,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", choices=("default", "paper"), default="default")
     parser.add_argument("--micro-batches", type=int, default=1, help="rbt.micro_batches")
-    parser.add_argument("--step-inputs", action="store_true", help="rbt.step_inputs")
+    parser.add_argument("--step-inputs", action=argparse.BooleanOptionalAction,
+                        help="rbt.step_inputs (default: the profile's)")
     parser.add_argument("--relabel-batch", type=int, help="rbt.relabel_batch (default: the profile's)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
@@ -57,7 +58,8 @@ def main() -> None:
         add_steps(buf, rng, 100_000)
     config = apply_profile(TrainConfig(), args.profile)
     rbt = dataclasses.replace(config.rbt, micro_batches=args.micro_batches,
-                              step_inputs=args.step_inputs,
+                              step_inputs=config.rbt.step_inputs if args.step_inputs is None
+                              else args.step_inputs,
                               relabel_batch=args.relabel_batch or config.rbt.relabel_batch)
     config = dataclasses.replace(config, bags="fixed:100", rbt=rbt)
     c = config.rbt

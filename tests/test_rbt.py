@@ -533,13 +533,20 @@ def test_ablations_train_end_to_end(cls):
 
 
 def test_no_state_head_means_no_state_loss():
+    """Without the state head the loss is the bag loss alone; with it, moving next_obs moves the
+    state loss. With step inputs next_obs also reaches r̂, so only without them does the whole
+    loss of rbt-nostate ignore next_obs."""
     buf = fill(ReplayBuffer(1000, OBS, ACT), 10, 20)
     w = buf.sample_windows(np.random.default_rng(0), 8, W)
     shifted = dataclasses.replace(w, next_obs=w.next_obs + 5)
-    for cls in (RBTNoState, RBT):
-        learner = make(cls).learner
-        same = eval_loss(learner, rbt.as_batch(shifted))[0] == eval_loss(learner, rbt.as_batch(w))[0]
-        assert same == (not cls.state_head)
+    for step_inputs in (False, True):
+        for cls in (RBTNoState, RBT):
+            learner = make(cls, config=dataclasses.replace(TINY, step_inputs=step_inputs)).learner
+            (loss, m), (moved_loss, moved) = (eval_loss(learner, rbt.as_batch(x)) for x in (w, shifted))
+            assert (m["rbt_state_loss"] != moved["rbt_state_loss"]) == cls.state_head
+            if not cls.state_head:
+                assert loss == m["rbt_bag_loss"] and moved_loss == moved["rbt_bag_loss"]
+                assert (loss == moved_loss) == (not step_inputs)
 
 
 # --------------------------------------------------------------------- windows

@@ -236,11 +236,11 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capsys, damage):
     assert not (directory / "summary.json").exists()  # refused, not overwritten
 
 
-@pytest.mark.parametrize("field", ["time_embedding", "least_squares_readout"])
+@pytest.mark.parametrize("field", ["time_embedding", "least_squares_readout", "step_inputs"])
 def test_runs_saved_before_a_default_changed_keep_the_value_they_ran_with(tmp_path, field):
-    """rbt.time_embedding's default went from on to off, rbt.least_squares_readout's from off to
-    on. A spec.json written before the field existed resumes and sweeps as the run it was;
-    runs of methods that never read the rbt section are unaffected."""
+    """rbt.time_embedding's default went from on to off, rbt.least_squares_readout's and
+    rbt.step_inputs' from off to on. A spec.json written before the field existed resumes and
+    sweeps as the run it was; runs of methods that never read the rbt section are unaffected."""
     default = getattr(TrainConfig().rbt, field)
     legacy_value = SAVED_BEFORE_FIELD["rbt"][field]
     assert legacy_value != default

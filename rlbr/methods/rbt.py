@@ -89,7 +89,7 @@ class RBTConfig:
     after 20k steps: 0.993 against 0.986, the linear anchor 0.991; fixed:100 after 40k: 0.990,
     anchor 0.989), and on walker-walk; returns were level (benchmarks/results: reward-recovery,
     learning). Runs saved before this field existed had it on (config.from_saved)."""
-    step_inputs: bool = False
+    step_inputs: bool = True
     """The reward head also reads step t's standardised s_t, a_t, s_{t+1}, an MLP embedding of
     s_{t+1} and Gymnasium's terminated flag (ours; [P][C]: no): r̂(s_t, a_t, s_{t+1}) in the
     context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are functions of the step's
@@ -202,7 +202,8 @@ class RBTConfig:
 PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
-    self_bias=0.0, time_embedding=True, least_squares_readout=False, relabel_batch=64,
+    self_bias=0.0, time_embedding=True, step_inputs=False, least_squares_readout=False,
+    relabel_batch=64,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to

@@ -162,7 +162,7 @@ def uses_section(method: str, section: str) -> bool:
 
 
 SAVED_BEFORE_FIELD = {"rbt": {"time_embedding": True, "readout_interval": 1,
-                              "least_squares_readout": False}}
+                              "least_squares_readout": False, "step_inputs": False}}
 """Fields whose default changed after runs were saved without them: the value those runs had."""
 
 
