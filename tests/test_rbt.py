@@ -542,7 +542,8 @@ def test_no_state_head_means_no_state_loss():
     for step_inputs in (False, True):
         for cls in (RBTNoState, RBT):
             learner = make(cls, config=dataclasses.replace(TINY, step_inputs=step_inputs)).learner
-            (loss, m), (moved_loss, moved) = (eval_loss(learner, rbt.as_batch(x)) for x in (w, shifted))
+            (loss, m), (moved_loss, moved) = (eval_loss(learner, rbt.as_batch(x))
+                                              for x in (w, shifted))
             assert (m["rbt_state_loss"] != moved["rbt_state_loss"]) == cls.state_head
             if not cls.state_head:
                 assert loss == m["rbt_bag_loss"] and moved_loss == moved["rbt_bag_loss"]

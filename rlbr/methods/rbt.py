@@ -91,20 +91,20 @@ class RBTConfig:
     learning). Runs saved before this field existed had it on (config.from_saved)."""
     step_inputs: bool = True
     """The reward head also reads step t's standardised s_t, a_t, s_{t+1}, an MLP embedding of
-    s_{t+1} and Gymnasium's terminated flag (ours; [P][C]: no): r̂(s_t, a_t, s_{t+1}) in the
-    context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are functions of the step's
-    motion, e.g. Hopper's forward velocity (x_{t+1} - x_t) / dt, which the causal outputs of step
-    t can only predict through learned dynamics, and the step that ends an episode often
-    differs (Hopper withholds its healthy bonus). The bidirectional layer's r̂_t also gets a
-    linear skip from step t's own inputs, which its attention would mix with other steps'. On
-    Hopper data, with `least_squares_readout`, held-out r after 1000 steps was 1.0000, 0.9999,
-    0.998 at fixed:25, fixed:100 and whole episodes (linear anchor 0.985, 0.984, 0.983; default
-    rbt 0.988, 0.982, 0.970 after 20k, 40k, 18k steps); Hopper's reward is linear in these
-    inputs and the flag, so the solve does most of that. Without the solve: 0.971 after 4000
-    steps at fixed:100. Returns are those of SAC on the true reward: at SAC's reward scale 1
-    three Hopper runs (r̂ r 0.999 online) ended below the default's on the same seeds (p =
-    0.023), as `oracle` trails the smoothed labels there; under `--reward-norm bag-rate` five
-    were level with the default and oracle (benchmarks/results/learning)."""
+    s_{t+1} and Gymnasium's terminated flag (ours; [P][C]: no; the paper profile has it off):
+    r̂(s_t, a_t, s_{t+1}) in the context of the window, as RRD's r̂(s, a, s'). MuJoCo rewards are
+    functions of the step's motion, e.g. Hopper's forward velocity (x_{t+1} - x_t) / dt, which
+    the causal outputs of step t can only predict through learned dynamics, and the step that
+    ends an episode often differs (Hopper withholds its healthy bonus). The bidirectional layer's
+    r̂_t also gets a linear skip from step t's own inputs, which its attention would mix with
+    other steps'. With `least_squares_readout`, held-out r on Hopper data was 1.0000, 0.9999 and
+    0.9956 at fixed:25, fixed:100 and whole episodes (linear anchor 0.990; without step inputs,
+    on another buffer, 0.974, 0.950, 0.920), and 0.993, 0.983 on walker-walk at fixed:25 and
+    fixed:100 (at lr 1e-3; without, at 3e-4, 0.989, 0.969; anchor 0.946, 0.844). Hopper's reward
+    is linear in these inputs and the flag, so there the solve does most of it. Returns at
+    fixed:100 did not differ significantly: Hopper 1028 against 688 without (five seeds, p = 0.12),
+    walker-walk 628 against 686 (three seeds, p = 0.72) (benchmarks/results: reward-recovery,
+    learning). Runs saved before this field existed had it off (config.from_saved)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
