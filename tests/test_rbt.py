@@ -364,12 +364,20 @@ def trained_by_gradient():
     return train_three_rounds(dataclasses.replace(TINY, least_squares_readout=False))
 
 
-@pytest.mark.parametrize("model", ["trained", "trained_by_gradient"])
+@pytest.fixture(scope="module")
+def trained_without_step_inputs():
+    """As `trained` with the reward head reading the transformer's outputs only, as in the paper
+    profile."""
+    return train_three_rounds(dataclasses.replace(TINY, step_inputs=False))
+
+
+@pytest.mark.parametrize("model", ["trained", "trained_by_gradient", "trained_without_step_inputs"])
 def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(model, request):
     """On the training bags, per-bag sums of r̂ match the bag rewards; on held-out episodes,
     r̂ correlates with the hidden step reward far better than the uniform share does (measured:
-    r 0.999 against 0.449 with the readout solved or trained by gradient; held-out bag-sum error
-    0.11 and 0.10 against a mean |R(B)| of 4.1; by gradient with the timestep embedding on,
+    r 0.999, 0.995 and 0.999 against 0.449 for the default, the readout trained by gradient and
+    no step inputs; held-out bag-sum error 0.094, 0.385 and 0.11 against a mean |R(B)| of 4.1;
+    without step inputs, by gradient, 0.999 and 0.10, and with the timestep embedding on too,
     0.996 and 0.32)."""
     method, buf, metrics = request.getfixturevalue(model)
     assert method.learner.step == 600
