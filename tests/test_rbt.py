@@ -143,7 +143,7 @@ def test_length_weighted_loss_is_the_least_squares_weighting():
 
 @pytest.mark.parametrize("cls,length_weighted,step_inputs",
                          [(RBT, False, False), (RBT, True, False), (RBTNoBidir, False, False),
-                          (RBT, False, True)])
+                          (RBT, False, True), (RBTNoBidir, False, True)])
 def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted,
                                                                         step_inputs):
     """solve_readout leaves the bag loss, taken over the same bags, with no gradient along r̂'s
@@ -168,7 +168,7 @@ def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, len
     scale = float(jnp.abs(start["params"][name]["kernel"][:, column]).max())
     assert float(jnp.abs(grad["kernel"][:, column]).max()) < 1e-3 * scale
     assert abs(float(grad["bias"][column])) < 1e-3 * scale
-    skip = step_inputs and cls.bidirectional  # r̂ then has a skip from step t's own inputs
+    skip = step_inputs  # r̂ then has a skip from step t's own inputs, past either head
     if skip:
         assert float(jnp.abs(end["params"]["reward_skip"]["kernel"]).max()) < 1e-3 * scale
     changed = jax.tree.map(lambda a, b: bool(np.any(a != b)), learner.params, solved.params)

@@ -19,6 +19,7 @@ from rlbr.bench import BenchConfig, train_config
 from rlbr.cli import main
 from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
+from rlbr.methods.base import restore_pytree
 from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
 from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved
@@ -234,6 +235,36 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capsys, damage):
     line = _error_line(capsys)
     assert "checkpoint" in line or "buffer" in line
     assert not (directory / "summary.json").exists()  # refused, not overwritten
+
+
+def test_restored_pytrees_must_have_the_saved_keys_and_shapes():
+    """flax's from_state_dict alone takes extra keys and other shapes without a word."""
+    template = {"w": np.zeros((2, 3), np.float32), "b": np.zeros(3, np.float32)}
+    saved = {"w": np.ones((2, 3), np.float32), "b": np.ones(3, np.float32)}
+    np.testing.assert_array_equal(restore_pytree(template, saved)["w"], saved["w"])
+    for state, what in (({"w": saved["w"]}, "missing"), ({**saved, "skip": saved["b"]}, "extra"),
+                        ({**saved, "w": np.ones((3, 3), np.float32)}, "shape")):
+        with pytest.raises(ValueError, match=what):
+            restore_pytree(template, state)
+
+
+def test_a_checkpoint_of_another_reward_model_is_refused(tmp_path, capsys):
+    """A reward model whose saved parameters are not the run's (here saved with step inputs,
+    resumed from a spec without them, as an architecture change between versions would leave
+    it) is one error line and exit 2, and the checkpoint stays as it was."""
+    config = tiny(tmp_path, method="rbt-nobidir", steps=300, checkpoint_every=100)
+    train(config)
+    directory = run_dir(config)
+    (directory / "summary.json").unlink()  # pretend it was interrupted after its checkpoint
+    spec = json.loads((directory / "spec.json").read_text())
+    spec["config"]["rbt"]["step_inputs"] = False
+    (directory / "spec.json").write_text(json.dumps(spec))
+    saved = sorted((p.name, p.read_bytes()) for p in (directory / "checkpoint").glob("*.*"))
+    capsys.readouterr()
+    flags = _flags(tmp_path, **{"--steps": "300", "--checkpoint-every": "100"})
+    assert main(["train", *flags, "--method", "rbt-nobidir", "--resume"]) == 2
+    assert "reward model state does not match this run's rbt-nobidir" in _error_line(capsys)
+    assert sorted((p.name, p.read_bytes()) for p in (directory / "checkpoint").glob("*.*")) == saved
 
 
 @pytest.mark.parametrize("field", ["time_embedding", "least_squares_readout", "step_inputs"])

@@ -49,6 +49,7 @@ from rlbr.agents import sac
 from rlbr.bags import parse_bags
 from rlbr.buffer import ReplayBuffer, Windows
 from rlbr.errors import RlbrError
+from rlbr.methods.base import restore_pytree
 from rlbr.methods.diagnostics import pearson, recovery
 from rlbr.methods.simple import Uniform
 from rlbr.methods.transformer import RewardBagTransformer, with_readout
@@ -638,7 +639,7 @@ class RBT(Uniform):
     def load_state_dict(self, state):
         # as device arrays, like a fresh learner's: the readout solve writes into params with .at
         self.learner = jax.tree.map(jnp.asarray,
-                                    serialization.from_state_dict(self.learner, state["learner"]))
+                                    restore_pytree(self.learner, state["learner"]))
         self.window, self.trained = int(state["window"]), bool(state["trained"])
         self.last_train, self.fresh_cursor = int(state["last_train"]), int(state["fresh_cursor"])
         self.refresh_cursor = int(state["refresh_cursor"])

@@ -37,6 +37,7 @@ from flax import serialization, struct
 
 from rlbr.agents import sac
 from rlbr.agents.networks import MLP
+from rlbr.methods.base import restore_pytree
 from rlbr.methods.simple import BagEnd
 
 INIT_STREAM = 7
@@ -217,7 +218,7 @@ class RND(BagEnd):
                 "obs_mean": mean, "obs_m2": m2, "obs_seen": self.obs_seen}
 
     def load_state_dict(self, state):
-        self.learner = serialization.from_state_dict(self.learner, state["learner"])
+        self.learner = restore_pytree(self.learner, state["learner"])
         self.obs_moments = (int(state["obs_count"]), np.asarray(state["obs_mean"], np.float64),
                             np.asarray(state["obs_m2"], np.float64))
         self.obs_seen = int(state["obs_seen"])

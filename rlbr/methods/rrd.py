@@ -38,7 +38,7 @@ from flax import serialization, struct
 from rlbr.agents import sac
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.errors import RlbrError
-from rlbr.methods.base import Method
+from rlbr.methods.base import Method, restore_pytree
 from rlbr.methods.diagnostics import RECOVERY_METRICS, recovery
 
 INIT_STREAM = 6
@@ -311,6 +311,6 @@ class RRD(Method):
                 "next_recovery": self.next_recovery, "metrics": dict(self.metrics)}
 
     def load_state_dict(self, state):
-        self.learner = serialization.from_state_dict(self.learner, state["learner"])
+        self.learner = restore_pytree(self.learner, state["learner"])
         self.next_recovery = int(state["next_recovery"])
         self.metrics = {k: float(v) for k, v in state["metrics"].items()}

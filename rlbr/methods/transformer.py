@@ -62,8 +62,9 @@ class RewardBagTransformer(nn.Module):
     steps of their own segment (several windows packed in one row, rlbr.buffer.pack_windows).
 
     bidirectional: r̂_t = Σ_l softmax_l(q_t·k_l / sqrt(d)) v_l over the real steps of the window
-    (the paper's layer and scale), plus a linear skip from step t's own inputs with
-    `step_inputs`; otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).
+    (the paper's layer and scale); otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).
+    With `step_inputs` either head gains the same linear skip from step t's own inputs, so that
+    the ablation takes away the attention alone.
     """
 
     obs_dim: int
@@ -83,9 +84,9 @@ class RewardBagTransformer(nn.Module):
     """Add the episode-timestep embedding to every token; without it every step reads row 0."""
     step_inputs: bool = False
     """The reward head also reads step t's own inputs s_t, a_t, s_{t+1} (`next_obs`), an MLP
-    embedding of s_{t+1} and the terminated flag, beside h_t; the bidirectional layer's r̂_t
-    then adds a linear skip from step t's own [h_t, inputs], which its attention would mix with
-    other steps'."""
+    embedding of s_{t+1} and the terminated flag, beside h_t; r̂_t then adds a linear skip
+    from step t's own [h_t, inputs], which the bidirectional layer would mix with other steps'
+    and the ablation's MLP would bend (Hopper's reward is linear in them)."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
@@ -127,12 +128,12 @@ class RewardBagTransformer(nn.Module):
             reward = jnp.einsum("bqk,bk->bq", attention, v[..., 0])
             # Σ_l α_tl (h_l·w + b) = (Σ_l α_tl h_l)·w + b, as the attention weights sum to 1.
             features = jnp.einsum("bqk,bkf->bqf", attention, g) if readout_input else None
-            if self.step_inputs:  # step t's own inputs also reach r̂_t unmixed by the attention
-                reward = reward + nn.Dense(1, use_bias=False, name="reward_skip")(g)[..., 0]
-                features = jnp.concatenate([features, g], -1) if readout_input else None
         else:
             features = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(g))
             reward = nn.Dense(1, name="reward_out")(features)[..., 0]
+        if self.step_inputs:  # step t's own inputs also reach r̂_t linearly, past either head
+            reward = reward + nn.Dense(1, use_bias=False, name="reward_skip")(g)[..., 0]
+            features = jnp.concatenate([features, g], -1) if readout_input else None
         next_obs = nn.Dense(self.obs_dim, name="state_head")(h) if self.state_head else None
         return (reward, next_obs, features) if readout_input else (reward, next_obs)
 
@@ -144,9 +145,10 @@ def with_readout(params: dict, bidirectional: bool, weight: jax.Array, bias: jax
     name, column = ("reward_qkv", -1) if bidirectional else ("reward_out", 0)
     layers = dict(params["params"])
     value = layers[name]["kernel"]
-    weight = jnp.broadcast_to(weight, (value.shape[0] * (1 + ("reward_skip" in layers)),))
+    skip = layers["reward_skip"]["kernel"].shape[0] if "reward_skip" in layers else 0
+    weight = jnp.broadcast_to(weight, (value.shape[0] + skip,))
     layers[name] = {"kernel": value.at[:, column].set(weight[:value.shape[0]]),
                     "bias": layers[name]["bias"].at[column].set(bias)}
-    if "reward_skip" in layers:
+    if skip:
         layers["reward_skip"] = {"kernel": weight[value.shape[0]:, None]}
     return {**params, "params": layers}

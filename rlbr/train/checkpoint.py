@@ -23,6 +23,7 @@ from flax import serialization
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
+from rlbr.methods.base import restore_pytree
 from rlbr.train.rundir import write_json
 
 FORMAT = 1
@@ -103,13 +104,17 @@ def restore(trainer) -> None:
     d = _dir(trainer)
     meta, state, buffer = load(trainer.dir)
     try:
-        agent = serialization.from_state_dict(trainer.agent, state["agent"])
+        agent = restore_pytree(trainer.agent, state["agent"])
     except (KeyError, ValueError, TypeError) as e:
         raise RlbrError(f"checkpoint {d}: agent state does not match this run's agent ({e})") from None
     if (buffer.obs_dim, buffer.act_dim) != (trainer.buffer.obs_dim, trainer.buffer.act_dim):
         raise RlbrError(f"checkpoint {d}: buffer shapes do not match this run's environment")
 
-    trainer.method.load_state_dict(state["method"])
+    try:
+        trainer.method.load_state_dict(state["method"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise RlbrError(f"checkpoint {d}: reward model state does not match this run's "
+                        f"{trainer.method.name} ({e})") from None
     if "bag_rates" in state:  # absent from checkpoints written before --reward-norm existed
         trainer.method.bag_rates.load_state_dict(state["bag_rates"])
     trainer.agent = agent
