@@ -98,11 +98,12 @@ class RBTConfig:
     the causal outputs of step t can only predict through learned dynamics, and the step that
     ends an episode often differs (Hopper withholds its healthy bonus). r̂_t also gets a linear
     skip from step t's own inputs, which the bidirectional attention would mix with other steps'
-    (rbt-nobidir and rbt-none keep it beside their MLP head). With `least_squares_readout`, held-out r on Hopper data was 1.0000, 0.9999 and
-    0.9956 at fixed:25, fixed:100 and whole episodes (linear anchor 0.990; without step inputs,
-    on another buffer, 0.974, 0.950, 0.920), and 0.993, 0.983 on walker-walk at fixed:25 and
-    fixed:100 (at lr 1e-3; without, at 3e-4, 0.989, 0.969; anchor 0.946, 0.844). Hopper's reward
-    is linear in these inputs and the flag, so there the solve does most of it. Returns at
+    (rbt-nobidir and rbt-none keep it beside their MLP head). With `least_squares_readout`,
+    held-out r on Hopper data was 1.0000, 0.9999 and 0.9956 at fixed:25, fixed:100 and whole
+    episodes (linear anchor 0.990; without step inputs, on another buffer, 0.974, 0.950, 0.920),
+    and 0.993, 0.983 on walker-walk at fixed:25 and fixed:100 (at lr 1e-3; without, at 3e-4,
+    0.989, 0.969; anchor 0.946, 0.844). Hopper's reward is linear in these inputs and the flag,
+    so there the solve does most of it. Returns at
     fixed:100 did not differ significantly: Hopper 1028 against 688 without (five seeds, p = 0.12),
     walker-walk 626 against 642 (four seeds, p = 0.90) (benchmarks/results: reward-recovery,
     learning). Runs saved before this field existed had it off (config.from_saved)."""
