@@ -103,10 +103,9 @@ class RBTConfig:
     episodes (linear anchor 0.990; without step inputs, on another buffer, 0.974, 0.950, 0.920),
     and 0.993, 0.983 on walker-walk at fixed:25 and fixed:100 (at lr 1e-3; without, at 3e-4,
     0.989, 0.969; anchor 0.946, 0.844). Hopper's reward is linear in these inputs and the flag,
-    so there the solve does most of it. Returns at
-    fixed:100 did not differ significantly: Hopper 1028 against 688 without (five seeds, p = 0.12),
-    walker-walk 626 against 642 (four seeds, p = 0.90) (benchmarks/results: reward-recovery,
-    learning). Runs saved before this field existed had it off (config.from_saved)."""
+    so there the solve does most of it. Returns at fixed:100 did not differ significantly:
+    Hopper 1028 against 688 without (five seeds, p = 0.12), walker-walk 626 against 642 (four
+    seeds, p = 0.90) (benchmarks/results: reward-recovery, learning). Runs saved before this field existed had it off (config.from_saved)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
