@@ -105,7 +105,8 @@ class RBTConfig:
     0.989, 0.969; anchor 0.946, 0.844). Hopper's reward is linear in these inputs and the flag,
     so there the solve does most of it. Returns at fixed:100 did not differ significantly:
     Hopper 1028 against 688 without (five seeds, p = 0.12), walker-walk 626 against 642 (four
-    seeds, p = 0.90) (benchmarks/results: reward-recovery, learning). Runs saved before this field existed had it off (config.from_saved)."""
+    seeds, p = 0.90) (benchmarks/results: reward-recovery, learning). Runs saved before this
+    field existed had it off (config.from_saved)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
