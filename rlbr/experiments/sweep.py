@@ -786,7 +786,8 @@ def cmd_sweep(argv: list[str]) -> int:
                         f"({'; '.join(_differences(conflicts[0], spec.get('config', {}))[:3])}); "
                         "give another --out")
     wanted = {"new", "partial"} | ({"failed"} if args.retry_failed else set())
-    todo = [r for r in sweep.runs if statuses[r.id] in wanted]
+    # seed by seed: a sweep stopped part-way holds every cell of its grid at fewer seeds
+    todo = sorted((r for r in sweep.runs if statuses[r.id] in wanted), key=lambda r: r.config.seed)
     for run in todo:
         if statuses[run.id] == "failed":
             _prepare(run)
