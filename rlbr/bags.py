@@ -23,6 +23,8 @@ PAPER_SETTINGS = {
     "broad": "arbitrary:100-200:-40..40",
 }
 
+BAG_REWARD_GRAMMAR = "sum, mean, max, min, discounted:G (0 < G <= 1)"
+
 GRAMMAR = "dense, fixed:L, traj, range:LO-HI, arbitrary:LO-HI:GLO..GHI, " + ", ".join(PAPER_SETTINGS)
 
 _INT = r"(-?\w+)"
@@ -105,16 +107,96 @@ def parse_bags(spec: str) -> BagSpec:
     return BagSpec(text, "arbitrary", lo, hi, gap_lo, gap_hi)
 
 
+@dataclasses.dataclass(frozen=True)
+class BagReward:
+    """A parsed `--bag-reward`: what a bag reports of the step rewards r_b..r_e it covers.
+
+    `sum` Σ r_t (the paper), `mean` Σ r_t / n, `max` / `min` the extreme r_t, `discounted:G`
+    Σ G^(t−b) r_t (G⁰ at the bag's first step; `discounted:1` is `sum`). The first three are
+    linear, R = Σ ω_t r_t; `weights(n)` gives ω scaled so that the first step weighs 1 and
+    `label_scale(n)` the factor that brings R to that scale (n for `mean`, else 1), so that a
+    sum-based objective (Σ ω r̂ − s·R)² reads `mean` exactly as `sum` on the label n·R."""
+
+    text: str = "sum"
+    kind: str = "sum"
+    gamma: float = 1.0
+
+    @property
+    def linear(self) -> bool:
+        return self.kind in ("sum", "mean", "discounted")
+
+    def weights(self, length: int | np.ndarray, offsets: np.ndarray | None = None) -> np.ndarray:
+        """ω of the steps at `offsets` (default 0..n−1) into bags of `length`, first step 1."""
+        if offsets is None:
+            offsets = np.arange(int(length))
+        if not self.linear:
+            raise ValueError(f"bag reward {self.text} is not a weighted sum")
+        if self.kind == "discounted":
+            return np.power(self.gamma, offsets, dtype=np.float64)
+        return np.ones(np.shape(offsets))
+
+    def label_scale(self, length) -> np.ndarray:
+        """The factor s with s·R = Σ weights·r: |B| for `mean`, 1 otherwise."""
+        length = np.asarray(length, np.float64)
+        return length if self.kind == "mean" else np.ones_like(length)
+
+    def constant(self, reward, length) -> np.ndarray:
+        """The per-step c with agg(c, ..., c) = R: R/n (sum), R (mean, max, min) and
+        R(1−G)/(1−G^n) (discounted): the rule of `uniform`."""
+        reward, length = np.asarray(reward, np.float64), np.asarray(length, np.float64)
+        if self.kind == "sum":
+            return reward / length
+        if self.kind == "discounted" and self.gamma != 1.0:
+            return reward * (1 - self.gamma) / (1 - np.power(self.gamma, length))
+        if self.kind == "discounted":
+            return reward / length
+        return reward
+
+    def aggregate(self, rewards) -> float:
+        """The bag reward of a bag with these step rewards (tests and offline labelling)."""
+        r = np.asarray(rewards, np.float64)
+        if self.kind == "max":
+            return float(r.max())
+        if self.kind == "min":
+            return float(r.min())
+        return float(self.weights(len(r)) @ r / self.label_scale(len(r)))
+
+
+def parse_bag_reward(text: str | BagReward) -> BagReward:
+    """Parse a `--bag-reward` string; anything else than the grammar raises RlbrError."""
+    if isinstance(text, BagReward):
+        return text
+    word = str(text).strip()
+    if word in ("sum", "mean", "max", "min"):
+        return BagReward(word, word)
+    head, _, tail = word.partition(":")
+    if head == "discounted" and tail:
+        try:
+            gamma = float(tail)
+        except ValueError:
+            raise RlbrError(f"bag reward {text!r}: G {tail!r} is not a number "
+                            f"(grammar: {BAG_REWARD_GRAMMAR})") from None
+        if not 0.0 < gamma <= 1.0:
+            raise RlbrError(f"bag reward {text!r}: G must be in (0, 1], got {gamma}")
+        return BagReward(word, "discounted", gamma)
+    raise RlbrError(f"unknown bag reward {text!r} (grammar: {BAG_REWARD_GRAMMAR})")
+
+
+SUM = BagReward()
+
+
 class BagCutter:
     """Cuts one episode into bags, step by step.
 
     `step(reward, last)` takes the step reward of the next step and returns the bags that close
-    at it. `last` closes every open bag (termination or truncation). A bag's reward is the sum of
-    the step rewards it covers, so a step covered by two overlapping bags counts in both.
+    at it. `last` closes every open bag (termination or truncation). A bag's reward is the
+    `bag_reward` aggregate (default the sum) of the step rewards it covers, so a step covered by
+    two overlapping bags counts in both.
     """
 
-    def __init__(self, spec: BagSpec, seed: int, episode: int):
+    def __init__(self, spec: BagSpec, seed: int, episode: int, bag_reward: BagReward = SUM):
         self.spec = spec
+        self.bag_reward = bag_reward
         self._rng = np.random.default_rng([seed, episode])
         self.t = 0  # index of the next step
         self._next_start = 0
@@ -141,10 +223,19 @@ class BagCutter:
     def step(self, reward: float, last: bool) -> list[Bag]:
         self._open_new_bags()
         closed, still_open = [], []
+        kind = self.bag_reward.kind
         for bag in self._open:
-            bag[2] += float(reward)
+            if kind == "sum" or kind == "mean":
+                bag[2] += float(reward)
+            elif kind == "discounted":
+                bag[2] += self.bag_reward.gamma ** (self.t - bag[0]) * float(reward)
+            elif bag[0] == self.t:  # max, min: the first step opens the running extreme
+                bag[2] = float(reward)
+            else:
+                bag[2] = (max if kind == "max" else min)(bag[2], float(reward))
             if last or bag[1] == self.t:
-                closed.append(Bag(bag[0], self.t, bag[2]))
+                value = bag[2] / (self.t - bag[0] + 1) if kind == "mean" else bag[2]
+                closed.append(Bag(bag[0], self.t, value))
             else:
                 still_open.append(bag)
         self._open = still_open
@@ -167,11 +258,12 @@ class BagCutter:
         self._open = [list(b) for b in state["open"]]
 
 
-def cut_episode(spec: BagSpec | str, rewards, seed: int = 0, episode: int = 0) -> list[Bag]:
+def cut_episode(spec: BagSpec | str, rewards, seed: int = 0, episode: int = 0,
+                bag_reward: BagReward | str = SUM) -> list[Bag]:
     """All bags of one finished episode with the given step rewards (offline use and tests)."""
     if isinstance(spec, str):
         spec = parse_bags(spec)
-    cutter = BagCutter(spec, seed, episode)
+    cutter = BagCutter(spec, seed, episode, parse_bag_reward(bag_reward))
     bags: list[Bag] = []
     for t, r in enumerate(rewards):
         bags.extend(cutter.step(r, last=t == len(rewards) - 1))

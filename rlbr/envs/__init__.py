@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FlattenObservation, RescaleAction
 
-from rlbr.bags import BagSpec, parse_bags
+from rlbr.bags import BagReward, BagSpec, parse_bag_reward, parse_bags
 from rlbr.envs.wrappers import BaggedReward, Float32Observation
 from rlbr.errors import RlbrError
 
@@ -50,7 +50,8 @@ def _make_dmc(env_id: str, seed: int, render_mode: str | None) -> gym.Env:
 
 
 def make_env(
-    env_id: str, bags: str | BagSpec = "dense", seed: int = 0, render_mode: str | None = None
+    env_id: str, bags: str | BagSpec = "dense", seed: int = 0, render_mode: str | None = None,
+    bag_reward: str | BagReward = "sum",
 ) -> gym.Env:
     """Build an environment whose reward is the bag reward of the given protocol.
 
@@ -65,13 +66,17 @@ def make_env(
     task's own sparse per-step reward, so `traj` gives the episode's standard DMC return as its
     one bag reward; evaluation returns are the standard DMC returns as well.
 
+    `bag_reward` is what a bag reports of its step rewards: sum (default), mean, max, min or
+    discounted:G (rlbr.bags.BagReward); `info["step_reward"]` stays the true step reward.
+
     See `BaggedReward` for the reward and the `info` keys of each step.
     """
     spec = parse_bags(bags) if isinstance(bags, str) else bags  # refuse a bad spec before building
+    aggregate = parse_bag_reward(bag_reward)
     if env_id.startswith("dmc:"):
         env = _make_dmc(env_id, seed, render_mode)
     else:
         env = _make_gym(env_id, render_mode)
-    env = BaggedReward(env, spec, seed)
+    env = BaggedReward(env, spec, seed, aggregate)
     env.action_space.seed(seed)
     return env

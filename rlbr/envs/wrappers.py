@@ -7,7 +7,7 @@ import math
 import gymnasium as gym
 import numpy as np
 
-from rlbr.bags import BagCutter, BagSpec, parse_bags
+from rlbr.bags import SUM, BagCutter, BagReward, BagSpec, parse_bag_reward, parse_bags
 from rlbr.errors import RlbrError
 
 
@@ -34,7 +34,8 @@ class Float32Observation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 class BaggedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Hides the step reward and reveals bag rewards instead.
 
-    The returned reward is the summed reward of the bags that close at this step (0.0 if none).
+    The returned reward is the summed reward of the bags that close at this step (0.0 if none);
+    each bag's reward is the `bag_reward` aggregate of its step rewards (default their sum).
     `info` gains `bags` (the Bag tuples closed at this step, in-episode step indices),
     `step_reward` (the hidden step reward, for diagnostics and the oracle only), `settled` (how
     many leading steps of the episode have final bag labels) and `episode_step`.
@@ -44,9 +45,12 @@ class BaggedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     to the next episode.
     """
 
-    def __init__(self, env: gym.Env, bags: str | BagSpec, seed: int = 0):
+    def __init__(self, env: gym.Env, bags: str | BagSpec, seed: int = 0,
+                 bag_reward: str | BagReward = SUM):
         self.bags = parse_bags(bags) if isinstance(bags, str) else bags
-        gym.utils.RecordConstructorArgs.__init__(self, bags=self.bags.text, seed=seed)
+        self.bag_reward = parse_bag_reward(bag_reward)
+        gym.utils.RecordConstructorArgs.__init__(self, bags=self.bags.text, seed=seed,
+                                                 bag_reward=self.bag_reward.text)
         super().__init__(env)
         self.bag_seed = seed
         self.episode = -1
@@ -58,7 +62,7 @@ class BaggedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.episode += 1
         else:
             self.bag_seed, self.episode = seed, 0
-        self._cutter = BagCutter(self.bags, self.bag_seed, self.episode)
+        self._cutter = BagCutter(self.bags, self.bag_seed, self.episode, self.bag_reward)
         return self.env.reset(seed=seed, options=options)
 
     def step(self, action):

@@ -7,6 +7,9 @@
 | uniform   | simple.py | R(B)/|B| on every step of the bag                    |
 | ircr      | ircr.py   | R(B) on every step, min-max normalised (RLBR's IRCR) |
 | rrd       | rrd.py    | r̂(s, a, s') of a randomized-return-decomposition MLP  |
+| rrd-unbiased | rrd.py | the same with the bias-corrected (unbiased) loss     |
+| diaster   | diaster.py | r̂(s, a) regressed on differences of a GRU sub-trajectory return |
+| lrr       | lrr.py    | μ(s, a) of per-step Gaussians fitted by bag likelihood |
 | rbt       | rbt.py    | r̂(s_t, a_t) of the Reward Bag Transformer            |
 | rbt-nobidir, rbt-nostate, rbt-none | rbt.py | the RBT ablations               |
 | hc        | hc.py     | R(B) at the bag end; critic H(interval so far) + C   |
@@ -24,13 +27,15 @@ from rlbr.methods.ircr import IRCR
 from rlbr.methods.lirpg import LIRPG
 from rlbr.methods.rbt import RBT, RBTNoBidir, RBTNone, RBTNoState
 from rlbr.methods.rnd import RND
-from rlbr.methods.rrd import RRD
+
+
+from rlbr.methods.rrd import RRD, RRDUnbiased
 from rlbr.methods.shaping import Shaping
 from rlbr.methods.simple import BagEnd, Oracle, Uniform
 
 METHODS: dict[str, type[Method]] = {m.name: m for m in (
-    Oracle, BagEnd, Uniform, IRCR, RRD, RBT, RBTNoBidir, RBTNoState, RBTNone, HC, RND,
-    Shaping, LIRPG)}
+    Oracle, BagEnd, Uniform, IRCR, RRD, RRDUnbiased, RBT, RBTNoBidir, RBTNoState,
+    RBTNone, HC, RND, Shaping, LIRPG)}
 
 
 def make_method(config, obs_dim: int, act_dim: int) -> Method:

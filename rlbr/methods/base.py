@@ -15,6 +15,7 @@ import numpy as np
 from flax import serialization, traverse_util
 
 from rlbr.agents import sac
+from rlbr.bags import parse_bag_reward
 from rlbr.buffer import BagTable, DeviceMirror, ReplayBuffer
 
 
@@ -69,12 +70,18 @@ class Method:
     only after them (off-policy learners); an on-policy learner (LIRPG) acts on-policy from step 0."""
     normalisable: ClassVar[bool] = True
     """Whether --reward-norm applies: the agent is SAC on the method's per-step labels."""
+    bag_rewards: ClassVar[tuple[str, ...]] = ("sum", "mean", "discounted", "max", "min")
+    """The --bag-reward aggregates the method reads (BagReward.kind); others are refused at start.
+    Methods that assume no decomposition take them all (their objective is the sum of labels)."""
 
     def __init__(self, config, obs_dim: int, act_dim: int):
         self.config = config
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.bag_reward = parse_bag_reward(getattr(config, "bag_reward", "sum"))
+        """The parsed --bag-reward (rlbr.bags.BagReward)."""
         self.bag_rates = RunningRange()
-        """Extrema of R(B)/|B| over every bag received: the map of --reward-norm bag-rate."""
+        """Extrema of the uniform share (R(B)/|B| for sums, BagReward.constant otherwise) over
+        every bag received: the map of --reward-norm bag-rate."""
 
     # --- rewards -------------------------------------------------------------------------
     def attach(self, buffer: ReplayBuffer) -> None:
@@ -85,7 +92,13 @@ class Method:
         """The loop's entry for the bags that just closed and the steps that just settled: label
         them, and track the bag rates that --reward-norm bag-rate maps by."""
         self.label(buffer, bags, lo, hi)
-        self.bag_rates.observe(bags.rate)
+        self.bag_rates.observe(self.uniform_share(bags))
+
+    def uniform_share(self, bags: BagTable) -> np.ndarray:
+        """Each bag's constant per-step reward c with agg(c, ..., c) = R(B): R(B)/|B| for sums."""
+        if self.bag_reward.kind == "sum":
+            return bags.rate
+        return self.bag_reward.constant(bags.reward, bags.length)
 
     def label(self, buffer: ReplayBuffer, bags: BagTable, lo: int, hi: int) -> None:
         """Write rewards for the bags that just closed and the steps that just settled
@@ -99,6 +112,12 @@ class Method:
         """The learned r̂ of the live settled absolute steps [lo, hi), for diagnostics and the
         case-study plot; None for methods that learn no per-step reward."""
         return None
+
+    def predict_with_std(self, buffer: ReplayBuffer, lo: int,
+                         hi: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(r̂, its std) of the live settled absolute steps [lo, hi); the std is None for methods
+        whose reward model has no spread (all but lrr)."""
+        return self.predict(buffer, lo, hi), None
 
     def reward_affine(self) -> tuple[float, float]:
         """(scale, shift) applied to the per-step label when SAC samples it. With --reward-norm

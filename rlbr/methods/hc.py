@@ -377,6 +377,9 @@ class HC(BagEnd):
     `sac` (R(B) on the bag's last step) and keeps the interval columns beside the buffer."""
 
     name = "hc"
+    bag_rewards = ("sum",)
+    """Its Σ b_φ regulariser assumes sums; the weighted forms of methods-new.md §4.3 are not
+    built, so other aggregates are refused."""
     normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 

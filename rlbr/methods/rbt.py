@@ -501,6 +501,9 @@ class RBT(Uniform):
     """
 
     name = "rbt"
+    bag_rewards = ("sum",)
+    """Its bag loss (Σ_B r̂ − R(B))² assumes sums; the weighted form of methods-new.md §4.3 is
+    not built, so other aggregates are refused."""
     bidirectional = True
     state_head = True
     metric_names = sac.METRIC_NAMES + TRAIN_METRICS + RECOVERY_METRICS

@@ -19,14 +19,25 @@ Choices, with sources ([C] RRD code, github.com/Stilwell-Git/Randomized-Return-D
   as SAC updates ([C] fuses one reward step into every critic step). So a whole SAC burst sees
   the reward model as it is after this burst's reward steps, where in [C] each critic step sees
   it one reward step older: a lag of at most one burst (`update_every` env steps) [I];
-- SAC itself is rlbr's JaxRL SAC (methods.md §7.2 recommends the port), not [C]'s variant.
+- SAC itself is rlbr's JaxRL SAC (methods.md §7.2 recommends the port), not [C]'s variant;
+- linear --bag-reward aggregates (methods-new.md §4.2) [I]: the loss is RRD's on
+  x_t = ω_t·r̂_t against s·R(B)/|B|, ω_t the aggregate's step weight (G^(t−b) for discounted:G)
+  and s its label scale (|B| for mean), so `mean` on label R is exactly `sum` on label |B|·R;
+  max and min are refused (a subset maximum estimates nothing of the bag's).
+
+`rrd-unbiased` (RRDUnbiased, methods-new.md §1) is the same model with the bias correction always
+on and, by default, `sampling="subset"`: a bag shorter than K gives all its steps once (K_eff =
+|B|, correction 0, the exact loss), a longer one a uniform K-subset with coefficient 1 − K/|B|;
+so its expected loss over the draws is exactly the decomposition loss ((Σ ω r̂ − s·R)/|B|)².
+Batch losses may be negative (the correction is subtracted); `rrd_loss` logs the uncorrected
+squared error.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -36,6 +47,7 @@ import optax
 from flax import serialization, struct
 
 from rlbr.agents import sac
+from rlbr.bags import SUM, BagReward
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method, restore_pytree
@@ -63,6 +75,11 @@ class RRDConfig:
     bias_correction: bool = False
     """Subtract coef·Var̂_I(r̂)/K from each bag's loss ([C] rrd_bias_correction, off by default);
     coef = 1 − K/|B| for distinct indices, 1 for i.i.d. ones (see `variance_coef`)."""
+    sampling: Literal["code", "subset"] | None = None
+    """How a bag shorter than K is drawn: `code` K i.i.d. steps, coefficient 1 ([C]); `subset`
+    each of its |B| steps once (K_eff = |B|, coefficient 0: the exact loss). None: code for rrd,
+    subset for rrd-unbiased (methods-new.md §1.6) [I]. Bags of at least K steps always give a
+    uniform K-subset."""
     updates_per_agent_update: float = 1.0
     """Reward-model steps per SAC update in a burst ([C]: one per critic step)."""
     scan_steps: int = 100
@@ -129,8 +146,27 @@ def bag_loss(predicted: jax.Array, target: jax.Array, var_coef: jax.Array,
     return error - (var_coef * predicted.var(-1, ddof=1)).mean() / k, error
 
 
+def weighted_bag_loss(predicted: jax.Array, weight: jax.Array, mask: jax.Array,
+                      target: jax.Array, var_coef: jax.Array,
+                      bias_correction: bool) -> tuple[jax.Array, jax.Array]:
+    """`bag_loss` on x = weight·r̂ over the drawn steps where `mask` holds (K_eff of them per
+    bag): the mean over bags of (mean_I x − target)², minus, with `bias_correction`, the mean
+    of var_coef · Var̂_I(x) / K_eff (ddof 1; 0 when K_eff = 1). Returns (loss, squared error)."""
+    x = weight * predicted
+    k = jnp.maximum(mask.sum(-1), 1)
+    mean = jnp.where(mask, x, 0.0).sum(-1) / k
+    error = jnp.square(mean - target).mean()
+    if not bias_correction:
+        return error, error
+    var = jnp.where(mask, jnp.square(x - mean[..., None]), 0.0).sum(-1) / jnp.maximum(k - 1, 1)
+    return error - (var_coef * var / k).mean(), error
+
+
 def loss_fn(params, learner: RRDLearner, batch: dict) -> tuple[jax.Array, jax.Array]:
     predicted = learner.net.apply(params, batch["obs"], batch["action"], batch["next_obs"])
+    if "weight" in batch:  # a linear aggregate or subset draws of short bags
+        return weighted_bag_loss(predicted, batch["weight"], batch["mask"], batch["target"],
+                                 batch["var_coef"], learner.config.bias_correction)
     return bag_loss(predicted, batch["target"], batch["var_coef"], learner.config.bias_correction)
 
 
@@ -210,10 +246,25 @@ def variance_coef(length: np.ndarray, k: int) -> np.ndarray:
     return np.where(k <= length, 1.0 - k / length, 1.0).astype(np.float32)
 
 
+def subset_offsets(rng: np.random.Generator, length: np.ndarray,
+                   k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets, mask), (len(length), k): a uniform k-subset of each bag of at least k steps,
+    and every step once (then padding, masked out) of each shorter one."""
+    offsets = np.minimum(np.arange(k), length[:, None] - 1)
+    mask = np.arange(k) < length[:, None]
+    long = length >= k
+    if long.any():
+        offsets[long] = bag_offsets(rng, length[long], k)
+    return offsets, mask
+
+
 def sample_bags(buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
-                shape: tuple[int, ...], k: int, length_weighted: bool) -> dict[str, np.ndarray]:
+                shape: tuple[int, ...], k: int, length_weighted: bool, sampling: str = "code",
+                bag_reward: BagReward = SUM) -> dict[str, np.ndarray]:
     """Bags of `table` (settled ones) drawn i.i.d. into `shape`, with K steps each: obs, action,
-    next_obs (*shape, K, dim), target R(B)/|B| and var_coef (*shape). Only bag rewards enter."""
+    next_obs (*shape, K, dim), target s·R(B)/|B| and var_coef (*shape); with subset `sampling`
+    or a non-sum `bag_reward`, also the steps' aggregate weights ω and the mask of real draws
+    (*shape, K). Only bag rewards enter."""
     length = table.length
     size = int(np.prod(shape))
     if length_weighted:
@@ -221,11 +272,25 @@ def sample_bags(buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
     else:
         pick = rng.integers(0, len(length), size)
     length = length[pick]
-    rows = buffer.rows(table.start[pick, None] + bag_offsets(rng, length, k)).reshape(*shape, k)
+    if sampling == "code" and bag_reward.kind == "sum":  # RRD as [C] has it
+        rows = buffer.rows(table.start[pick, None] + bag_offsets(rng, length, k)).reshape(*shape, k)
+        return {"obs": buffer.obs[rows], "action": buffer.action[rows],
+                "next_obs": buffer.next_obs[rows],
+                "target": (table.reward[pick] / length).astype(np.float32).reshape(shape),
+                "var_coef": variance_coef(length, k).reshape(shape)}
+    if sampling == "code":
+        offsets, mask = bag_offsets(rng, length, k), np.ones((size, k), bool)
+        coef = variance_coef(length, k)
+    else:
+        offsets, mask = subset_offsets(rng, length, k)
+        coef = (1.0 - mask.sum(1) / length).astype(np.float32)
+    rows = buffer.rows(table.start[pick, None] + offsets).reshape(*shape, k)
+    target = bag_reward.label_scale(length) * table.reward[pick] / length
     return {"obs": buffer.obs[rows], "action": buffer.action[rows],
             "next_obs": buffer.next_obs[rows],
-            "target": (table.reward[pick] / length).astype(np.float32).reshape(shape),
-            "var_coef": variance_coef(length, k).reshape(shape)}
+            "target": target.astype(np.float32).reshape(shape), "var_coef": coef.reshape(shape),
+            "weight": bag_reward.weights(0, offsets).astype(np.float32).reshape(*shape, k),
+            "mask": mask.reshape(*shape, k)}
 
 
 def predict_steps(learner: RRDLearner, buffer: ReplayBuffer, idx: np.ndarray,
@@ -245,28 +310,26 @@ def predict_steps(learner: RRDLearner, buffer: ReplayBuffer, idx: np.ndarray,
 # --------------------------------------------------------------------- the Method
 
 
-class RRD(Method):
-    """RRD on bags. Reads `config.rrd` (an RRDConfig), `config.update_every` and
-    `config.updates_per_step` (the SAC updates per burst, which set the reward steps per burst)
-    and `config.seed`."""
+class OnTheFlyReward(Method):
+    """A method whose Markov reward model SAC reads on the fly (`update_sac`): the shared part of
+    rrd, rrd-unbiased, lrr and diaster. A subclass sets `self.learner` (a pytree with `params`
+    and a `net` called as net.apply(params, obs, action, next_obs)) and implements `fit`; its
+    config section `settings` has `updates_per_agent_update`, `recovery_every` and
+    `recovery_steps`. Reads `config.update_every`, `config.updates_per_step` (the SAC updates
+    per burst, which set the reward steps per burst) and `config.seed`."""
 
-    name = "rrd"
-    metric_names = sac.METRIC_NAMES + ("rrd_loss",) + RECOVERY_METRICS
+    metric_names = sac.METRIC_NAMES + RECOVERY_METRICS
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
+    def __init__(self, config, obs_dim: int, act_dim: int, settings):
         super().__init__(config, obs_dim, act_dim)
-        self.rrd: RRDConfig = config.rrd
-        if self.rrd.bias_correction and self.rrd.sample_size < 2:
-            raise RlbrError("rrd: bias_correction needs sample_size >= 2 (a sample variance)")
-        key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
-        self.learner = RRDLearner.create(key, obs_dim, act_dim, self.rrd)
+        self.settings = settings
+        self.init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
         sac_updates = round(config.update_every * config.updates_per_step)
-        self.steps_per_update = round(sac_updates * self.rrd.updates_per_agent_update)
+        self.steps_per_update = round(sac_updates * settings.updates_per_agent_update)
         self.next_recovery = 0  # env step from which the next diagnostic is due
         self.metrics: dict[str, float] = {}
 
     def update(self, buffer, key, env_step):
-        c = self.rrd
         table = settled_bags(buffer)
         if len(table.id) == 0 or self.steps_per_update == 0:
             return dict(self.metrics)
@@ -274,26 +337,18 @@ class RRD(Method):
         self.metrics.update(self.fit(buffer, table, rng, self.steps_per_update))
         if env_step >= self.next_recovery:
             self.metrics.update(self.recovery(buffer, table))
-            self.next_recovery = env_step + c.recovery_every
+            self.next_recovery = env_step + self.settings.recovery_every
         return dict(self.metrics)
 
     def fit(self, buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
             steps: int) -> dict[str, float]:
-        """`steps` gradient steps on bags of `table`, in scans of at most `scan_steps` (also
-        offline: benchmarks/reward_recovery.py); returns the mean loss."""
-        c, total = self.rrd, 0.0
-        for done in range(0, steps, c.scan_steps):
-            n = min(c.scan_steps, steps - done)
-            batches = sample_bags(buffer, table, rng, (n, c.bags_per_step), c.sample_size,
-                                  c.length_weighted)
-            self.learner, metrics = update(self.learner, batches)
-            total += float(metrics["rrd_loss"]) * n
-        return {"rrd_loss": total / steps}
+        """`steps` gradient steps on bags of `table`; returns the mean loss (also offline)."""
+        raise NotImplementedError
 
     def recovery(self, buffer: ReplayBuffer, table: BagTable) -> dict[str, float]:
         """The diagnostics on the latest `recovery_steps` settled steps: recent steps that the
         model has trained on, a running check, not a held-out score."""
-        lo = max(buffer.oldest, buffer.settled - self.rrd.recovery_steps)
+        lo = max(buffer.oldest, buffer.settled - self.settings.recovery_steps)
         idx = np.arange(lo, buffer.settled)
         predicted = predict_steps(self.learner, buffer, idx)
         return recovery(predicted, buffer.step_reward[buffer.rows(idx)], table, lo)
@@ -314,3 +369,48 @@ class RRD(Method):
         self.learner = restore_pytree(self.learner, state["learner"])
         self.next_recovery = int(state["next_recovery"])
         self.metrics = {k: float(v) for k, v in state["metrics"].items()}
+
+
+class RRD(OnTheFlyReward):
+    """RRD on bags. Reads `config.rrd` (an RRDConfig) and what OnTheFlyReward reads."""
+
+    name = "rrd"
+    metric_names = sac.METRIC_NAMES + ("rrd_loss",) + RECOVERY_METRICS
+    bag_rewards = ("sum", "mean", "discounted")
+
+    def __init__(self, config, obs_dim: int, act_dim: int):
+        self.rrd: RRDConfig = self.section(config.rrd)
+        super().__init__(config, obs_dim, act_dim, self.rrd)
+        if self.rrd.bias_correction and self.rrd.sample_size < 2:
+            raise RlbrError(f"{self.name}: bias_correction needs sample_size >= 2 "
+                            "(a sample variance)")
+        self.learner = RRDLearner.create(self.init_key, obs_dim, act_dim, self.rrd)
+
+    @staticmethod
+    def section(rrd: RRDConfig) -> RRDConfig:
+        """The RRDConfig this variant runs: `config.rrd` with its sampling resolved."""
+        return dataclasses.replace(rrd, sampling=rrd.sampling or "code")
+
+    def fit(self, buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
+            steps: int) -> dict[str, float]:
+        """`steps` gradient steps on bags of `table`, in scans of at most `scan_steps` (also
+        offline: benchmarks/reward_recovery.py); returns the mean loss."""
+        c, total = self.rrd, 0.0
+        for done in range(0, steps, c.scan_steps):
+            n = min(c.scan_steps, steps - done)
+            batches = sample_bags(buffer, table, rng, (n, c.bags_per_step), c.sample_size,
+                                  c.length_weighted, c.sampling, self.bag_reward)
+            self.learner, metrics = update(self.learner, batches)
+            total += float(metrics["rrd_loss"]) * n
+        return {"rrd_loss": total / steps}
+
+
+class RRDUnbiased(RRD):
+    """RRD-unbiased (methods-new.md §1): RRD with the bias correction always on, reading
+    `config.rrd`; bags shorter than K are drawn whole unless `rrd.sampling` says `code`."""
+
+    name = "rrd-unbiased"
+
+    @staticmethod
+    def section(rrd: RRDConfig) -> RRDConfig:
+        return dataclasses.replace(rrd, bias_correction=True, sampling=rrd.sampling or "subset")

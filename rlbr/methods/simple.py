@@ -2,7 +2,9 @@
 
 - `oracle`: SAC on the hidden step reward (the upper reference; it cheats by design).
 - `sac`: SAC on the raw bag reward, R(B) on the bag's last step and 0 elsewhere.
-- `uniform`: R(B)/|B| on every step of the bag (a step in two overlapping bags gets both shares).
+- `uniform`: R(B)/|B| on every step of the bag (a step in two overlapping bags gets both shares);
+  under another --bag-reward, the constant c with agg(c, ..., c) = R(B) (BagReward.constant:
+  R for mean, R(1−G)/(1−G^n) for discounted:G, and R for max and min, a heuristic there).
 """
 
 from __future__ import annotations
@@ -41,4 +43,4 @@ class Uniform(Method):
 
     def label(self, buffer, bags, lo, hi):
         idx, segment = buffer.bag_steps(bags.id)
-        add_rewards(buffer, idx, bags.rate[segment])
+        add_rewards(buffer, idx, self.uniform_share(bags)[segment])

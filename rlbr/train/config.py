@@ -27,6 +27,10 @@ class TrainConfig:
     """Gymnasium id with a Box action space, or dmc:DOMAIN-TASK."""
     bags: str = "traj"
     """Bag protocol (dense, fixed:L, traj, range:LO-HI, arbitrary:LO-HI:GLO..GHI, short, long, narrow, broad)."""
+    bag_reward: str = "sum"
+    """What a bag reports of its step rewards: sum, mean, max, min or discounted:G (the
+    G-discounted sum from the bag's first step). Methods that assume sums refuse what they cannot
+    read; oracle and evaluation always use the true step return."""
     method: str = "uniform"
     """Reward redistribution method (see `rlbr.methods.METHODS`)."""
     reward_norm: typing.Literal["none", "bag-rate"] = "none"

@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rlbr.bags import parse_bags
+from rlbr.bags import parse_bag_reward, parse_bags
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.envs import make_env
 from rlbr.errors import RlbrError
@@ -57,6 +57,18 @@ def check_reward_norm(reward_norm: str, method: str) -> None:
                         f"per-step labels ({takers}), not {method}")
 
 
+def check_bag_reward(bag_reward: str, method: str) -> None:
+    """Refuse a --bag-reward the method cannot read (Method.bag_rewards)."""
+    from rlbr.methods import METHODS
+
+    aggregate = parse_bag_reward(bag_reward)
+    accepted = METHODS[method].bag_rewards
+    if aggregate.kind not in accepted:
+        names = ", ".join("discounted:G" if a == "discounted" else a for a in accepted)
+        raise RlbrError(f"--bag-reward {aggregate.text}: {method} assumes a weighted sum of step "
+                        f"rewards and cannot learn from it (it accepts {names})")
+
+
 def validate(config: TrainConfig) -> None:
     """Refuse bad input before anything is created on disk."""
     from rlbr.methods import METHODS
@@ -70,6 +82,7 @@ def validate(config: TrainConfig) -> None:
     if config.start_steps < 0 or config.updates_per_step < 0:
         raise RlbrError("--start-steps and --updates-per-step must not be negative")
     check_reward_norm(config.reward_norm, config.method)
+    check_bag_reward(config.bag_reward, config.method)
     make_env(config.env, bags=config.bags).close()  # unknown env ids, bad specs, discrete actions
 
 
@@ -78,7 +91,7 @@ class Trainer:
         self.config, self.dir = config, directory
         c = config
         self.spec = parse_bags(c.bags)
-        self.env = make_env(c.env, bags=self.spec, seed=c.seed)
+        self.env = make_env(c.env, bags=self.spec, seed=c.seed, bag_reward=c.bag_reward)
         self.eval_envs = [make_env(c.env, bags="dense", seed=c.seed + 42) for _ in range(c.eval_episodes)]
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
