@@ -22,19 +22,19 @@ from __future__ import annotations
 
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method
+from rlbr.methods.diaster import Diaster
 from rlbr.methods.hc import HC
 from rlbr.methods.ircr import IRCR
 from rlbr.methods.lirpg import LIRPG
+from rlbr.methods.lrr import LRR
 from rlbr.methods.rbt import RBT, RBTNoBidir, RBTNone, RBTNoState
 from rlbr.methods.rnd import RND
-
-
 from rlbr.methods.rrd import RRD, RRDUnbiased
 from rlbr.methods.shaping import Shaping
 from rlbr.methods.simple import BagEnd, Oracle, Uniform
 
 METHODS: dict[str, type[Method]] = {m.name: m for m in (
-    Oracle, BagEnd, Uniform, IRCR, RRD, RRDUnbiased, RBT, RBTNoBidir, RBTNoState,
+    Oracle, BagEnd, Uniform, IRCR, RRD, RRDUnbiased, Diaster, LRR, RBT, RBTNoBidir, RBTNoState,
     RBTNone, HC, RND, Shaping, LIRPG)}
 
 

@@ -265,13 +265,9 @@ def sample_bags(buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
     next_obs (*shape, K, dim), target s·R(B)/|B| and var_coef (*shape); with subset `sampling`
     or a non-sum `bag_reward`, also the steps' aggregate weights ω and the mask of real draws
     (*shape, K). Only bag rewards enter."""
-    length = table.length
     size = int(np.prod(shape))
-    if length_weighted:
-        pick = np.searchsorted(np.cumsum(length), rng.integers(0, length.sum(), size), "right")
-    else:
-        pick = rng.integers(0, len(length), size)
-    length = length[pick]
+    pick = pick_bags(table, rng, size, length_weighted)
+    length = table.length[pick]
     if sampling == "code" and bag_reward.kind == "sum":  # RRD as [C] has it
         rows = buffer.rows(table.start[pick, None] + bag_offsets(rng, length, k)).reshape(*shape, k)
         return {"obs": buffer.obs[rows], "action": buffer.action[rows],
@@ -291,6 +287,35 @@ def sample_bags(buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
             "target": target.astype(np.float32).reshape(shape), "var_coef": coef.reshape(shape),
             "weight": bag_reward.weights(0, offsets).astype(np.float32).reshape(*shape, k),
             "mask": mask.reshape(*shape, k)}
+
+
+def pick_bags(table: BagTable, rng: np.random.Generator, size: int,
+              length_weighted: bool) -> np.ndarray:
+    """`size` rows of `table` drawn i.i.d., with probability ∝ |B| or uniformly."""
+    length = table.length
+    if length_weighted:
+        return np.searchsorted(np.cumsum(length), rng.integers(0, length.sum(), size), "right")
+    return rng.integers(0, len(length), size)
+
+
+def whole_bags(buffer: ReplayBuffer, table: BagTable, pick: np.ndarray, shape: tuple[int, ...],
+               bag_reward: BagReward = SUM) -> dict[str, np.ndarray]:
+    """The bags `pick` of `table` whole, into `shape`, each padded to P steps (a power of two
+    >= 16, covering the longest, to bound compilations): obs, action, next_obs (*shape, P, dim),
+    mask and ω, the aggregate's step weights (*shape, P), label s·R(B) and length (*shape)."""
+    length = table.length[pick]
+    padded = max(16, 1 << (int(length.max()) - 1).bit_length())
+    offsets = np.arange(padded)
+    mask = offsets < length[:, None]
+    rows = buffer.rows(table.start[pick, None] + np.minimum(offsets, length[:, None] - 1))
+    rows = rows.reshape(*shape, padded)
+    weight = np.where(mask, bag_reward.weights(0, np.broadcast_to(offsets, mask.shape)), 0.0)
+    label = bag_reward.label_scale(length) * table.reward[pick]
+    return {"obs": buffer.obs[rows], "action": buffer.action[rows],
+            "next_obs": buffer.next_obs[rows], "mask": mask.reshape(*shape, padded),
+            "weight": weight.astype(np.float32).reshape(*shape, padded),
+            "label": label.astype(np.float32).reshape(shape),
+            "length": length.astype(np.int32).reshape(shape)}
 
 
 def predict_steps(learner: RRDLearner, buffer: ReplayBuffer, idx: np.ndarray,
@@ -314,8 +339,8 @@ class OnTheFlyReward(Method):
     """A method whose Markov reward model SAC reads on the fly (`update_sac`): the shared part of
     rrd, rrd-unbiased, lrr and diaster. A subclass sets `self.learner` (a pytree with `params`
     and a `net` called as net.apply(params, obs, action, next_obs)) and implements `fit`; its
-    config section `settings` has `updates_per_agent_update`, `recovery_every` and
-    `recovery_steps`. Reads `config.update_every`, `config.updates_per_step` (the SAC updates
+    config section `settings` has `recovery_every`, `recovery_steps` and, for methods that train
+    in every burst, `updates_per_agent_update`. Reads `config.update_every`, `config.updates_per_step` (the SAC updates
     per burst, which set the reward steps per burst) and `config.seed`."""
 
     metric_names = sac.METRIC_NAMES + RECOVERY_METRICS
@@ -325,13 +350,19 @@ class OnTheFlyReward(Method):
         self.settings = settings
         self.init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
         sac_updates = round(config.update_every * config.updates_per_step)
-        self.steps_per_update = round(sac_updates * settings.updates_per_agent_update)
+        per_update = getattr(settings, "updates_per_agent_update", None)
+        self.steps_per_update = None if per_update is None else round(sac_updates * per_update)
+        """Gradient steps per burst; None: the method's own schedule (`due`, `fit`'s default)."""
         self.next_recovery = 0  # env step from which the next diagnostic is due
         self.metrics: dict[str, float] = {}
 
+    def due(self, env_step: int) -> bool:
+        """Whether this burst trains the reward model (a settled bag exists)."""
+        return self.steps_per_update != 0
+
     def update(self, buffer, key, env_step):
         table = settled_bags(buffer)
-        if len(table.id) == 0 or self.steps_per_update == 0:
+        if len(table.id) == 0 or not self.due(env_step):
             return dict(self.metrics)
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)))
         self.metrics.update(self.fit(buffer, table, rng, self.steps_per_update))
@@ -341,8 +372,9 @@ class OnTheFlyReward(Method):
         return dict(self.metrics)
 
     def fit(self, buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
-            steps: int) -> dict[str, float]:
-        """`steps` gradient steps on bags of `table`; returns the mean loss (also offline)."""
+            steps: int | None) -> dict[str, float]:
+        """`steps` gradient steps on bags of `table` (None: the method's own count); returns
+        the mean losses. Also used offline."""
         raise NotImplementedError
 
     def recovery(self, buffer: ReplayBuffer, table: BagTable) -> dict[str, float]:

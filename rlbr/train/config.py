@@ -10,9 +10,11 @@ import typing
 
 from rlbr.agents.sac import SACConfig
 from rlbr.errors import RlbrError
-from rlbr.methods import rbt, shaping
+from rlbr.methods import diaster, rbt, shaping
+from rlbr.methods.diaster import DiasterConfig
 from rlbr.methods.hc import HCConfig
 from rlbr.methods.lirpg import LIRPGConfig
+from rlbr.methods.lrr import LRRConfig
 from rlbr.methods.rbt import RBTConfig
 from rlbr.methods.rnd import RNDConfig
 from rlbr.methods.rrd import RRDConfig
@@ -63,6 +65,9 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     sac: SACConfig = SACConfig()
     rrd: RRDConfig = RRDConfig()
+    """Shared by rrd and rrd-unbiased (which forces bias_correction on)."""
+    diaster: DiasterConfig = DiasterConfig()
+    lrr: LRRConfig = LRRConfig()
     rbt: RBTConfig = RBTConfig()
     """Shared by rbt and its ablations (rbt-nobidir, rbt-nostate, rbt-none)."""
     hc: HCConfig = HCConfig()
@@ -77,7 +82,7 @@ PROFILES = {
     "default": {},
     # methods.md §3.5 and §5: 1e4 random steps, bursts of 1000 updates every 1000 steps, 1e6 steps.
     "paper": {"steps": 1_000_000, "start_steps": 10_000, "update_every": 1000, "rbt": rbt.PAPER,
-              "shaping": shaping.PAPER},
+              "shaping": shaping.PAPER, "diaster": diaster.PAPER},
 }
 
 
