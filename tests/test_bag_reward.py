@@ -1,0 +1,146 @@
+"""--bag-reward: every aggregate reproduced exactly from the step rewards by the cutter, the
+wrapper and the buffer's bag table; methods that assume sums refuse what they cannot read with
+one line before anything is written; a method that supports mean and discounted:G trains under
+them end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rlbr.bags import cut_episode, parse_bag_reward
+from rlbr.cli import main
+from rlbr.envs import make_env
+from rlbr.errors import RlbrError
+from rlbr.methods import METHODS, make_method
+from rlbr.train import checkpoint
+from rlbr.train.config import TrainConfig
+from rlbr.train.loop import validate
+
+AGGREGATES = ["sum", "mean", "max", "min", "discounted:0.9", "discounted:1"]
+
+
+def expected(aggregate: str, r: np.ndarray) -> float:
+    """The aggregate of one bag's step rewards, written out independently of rlbr.bags."""
+    if aggregate == "sum":
+        return r.sum()
+    if aggregate == "mean":
+        return r.mean()
+    if aggregate == "max":
+        return r.max()
+    if aggregate == "min":
+        return r.min()
+    gamma = float(aggregate.split(":")[1])
+    return (gamma ** np.arange(len(r)) * r).sum()
+
+
+@pytest.mark.parametrize("aggregate", AGGREGATES)
+@pytest.mark.parametrize("spec", ["fixed:7", "arbitrary:3-9:-2..3", "traj", "dense"])
+def test_the_cutter_reports_each_aggregate_of_the_step_rewards(aggregate, spec):
+    r = np.random.default_rng(0).normal(size=60)
+    bags = cut_episode(spec, r, seed=1, bag_reward=aggregate)
+    assert bags
+    for bag in bags:
+        assert bag.reward == pytest.approx(expected(aggregate, r[bag.start : bag.end + 1]),
+                                           rel=1e-9, abs=1e-12)
+
+
+def test_discounted_one_is_the_sum_and_discounting_starts_at_the_bags_first_step():
+    r = np.random.default_rng(1).normal(size=30)
+    plain = cut_episode("fixed:6", r)
+    assert [b.reward for b in cut_episode("fixed:6", r, bag_reward="discounted:1")] == \
+        pytest.approx([b.reward for b in plain])
+    second = cut_episode("fixed:6", r, bag_reward="discounted:0.5")[1]
+    assert second.reward == pytest.approx(r[6] + 0.5 * r[7] + 0.25 * r[8] + 0.125 * r[9]
+                                          + 0.0625 * r[10] + 0.03125 * r[11])
+
+
+@pytest.mark.parametrize("aggregate", ["mean", "max", "discounted:0.99"])
+def test_the_wrapper_reveals_the_aggregate_and_keeps_the_true_step_reward(aggregate):
+    env = make_env("Pendulum-v1", bags="fixed:13", seed=0, bag_reward=aggregate)
+    env.reset(seed=0)
+    steps, bags, revealed = [], [], 0.0
+    for _ in range(60):
+        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        steps.append(info["step_reward"])
+        bags.extend(info["bags"])
+        revealed += reward
+    steps = np.array(steps)
+    assert len(bags) == 4
+    for bag in bags:
+        assert bag.reward == pytest.approx(expected(aggregate, steps[bag.start : bag.end + 1]),
+                                           rel=1e-6)
+    assert revealed == pytest.approx(sum(b.reward for b in bags), rel=1e-6)
+
+
+@pytest.mark.parametrize("text", ["median", "discounted", "discounted:x", "discounted:0",
+                                  "discounted:1.5", "sum:2"])
+def test_malformed_bag_rewards_are_refused(text):
+    with pytest.raises(RlbrError, match="bag reward"):
+        parse_bag_reward(text)
+    with pytest.raises(RlbrError):
+        validate(TrainConfig(method="uniform", bag_reward=text))
+
+
+@pytest.mark.parametrize("method", ["rrd", "rrd-unbiased", "rbt", "diaster", "lrr", "hc"])
+@pytest.mark.parametrize("aggregate", ["max", "min"])
+def test_methods_that_assume_sums_refuse_max_and_min(method, aggregate):
+    with pytest.raises(RlbrError) as error:
+        validate(TrainConfig(method=method, bag_reward=aggregate))
+    line = str(error.value)
+    assert "\n" not in line and method in line and aggregate in line
+
+
+def test_what_each_method_accepts():
+    accepts = {name: set(m.bag_rewards) for name, m in METHODS.items()}
+    linear = {"sum", "mean", "discounted"}
+    for name in ("rrd", "rrd-unbiased", "diaster", "lrr"):
+        assert accepts[name] == linear
+    for name in ("oracle", "sac", "uniform", "ircr", "lirpg", "shaping", "rnd"):
+        assert accepts[name] == linear | {"max", "min"}
+    for name in ("hc", "rbt", "rbt-nobidir", "rbt-nostate", "rbt-none"):
+        assert accepts[name] == {"sum"}
+
+
+def test_a_refusal_is_one_line_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "runs"
+    assert main(["train", "--method", "rrd", "--bag-reward", "max", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rlbr: error: --bag-reward max: rrd") and "\n" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("aggregate", ["mean", "discounted:0.9", "max"])
+def test_uniform_labels_each_step_with_the_constant_of_the_aggregate(aggregate):
+    from test_methods import filled
+
+    bag_reward = parse_bag_reward(aggregate)
+    buffer = filled("fixed:7")  # bags of summed rewards: only their lengths matter here
+    method = make_method(TrainConfig(method="uniform", bag_reward=aggregate, bags="fixed:7"), 3, 1)
+    bags = buffer.bags()
+    method.receive(buffer, bags, 0, buffer.total)
+    idx, segment = buffer.bag_steps(bags.id)
+    labels = buffer.reward[buffer.rows(idx)]
+    for i, bag in enumerate(bags.id):
+        share = labels[segment == i]
+        assert bag_reward.aggregate(share) == pytest.approx(bags.reward[i], rel=1e-5)
+
+
+TINY = ["--env", "Pendulum-v1", "--bags", "fixed:25", "--steps", "400", "--start-steps", "200",
+        "--update-every", "50", "--eval-every", "400", "--eval-episodes", "1", "--log-every", "200",
+        "--sac.hidden-dims", "32", "32", "--sac.batch-size", "64", "--lrr.hidden-dims", "32", "32",
+        "--no-progress"]
+
+
+@pytest.mark.parametrize("aggregate", ["mean", "discounted:0.99"])
+def test_lrr_trains_end_to_end_and_the_buffer_stores_the_aggregate(aggregate, tmp_path):
+    args = ["train", "--method", "lrr", "--bag-reward", aggregate, "--out", str(tmp_path), *TINY]
+    assert main(args) == 0
+    run = tmp_path / "Pendulum-v1" / "fixed_25" / "lrr" / "seed0"
+    assert "nan" not in (run / "train.csv").read_text().splitlines()[-1]
+    _, _, buffer = checkpoint.load(run)
+    bags = buffer.bags()
+    assert len(bags.id) == 16
+    for start, end, reward in zip(bags.start, bags.end, bags.reward):
+        r = buffer.step_reward[buffer.rows(np.arange(start, end + 1))].astype(np.float64)
+        assert reward == pytest.approx(expected(aggregate, r), rel=1e-5)
