@@ -82,7 +82,8 @@ def test_malformed_bag_rewards_are_refused(text):
         validate(TrainConfig(method="uniform", bag_reward=text))
 
 
-@pytest.mark.parametrize("method", ["rrd", "rrd-unbiased", "rbt", "diaster", "lrr", "hc"])
+@pytest.mark.parametrize("method", ["rrd", "rrd-unbiased", "rbt", "rbt-none", "diaster", "lrr",
+                                    "hc"])
 @pytest.mark.parametrize("aggregate", ["max", "min"])
 def test_methods_that_assume_sums_refuse_max_and_min(method, aggregate):
     with pytest.raises(RlbrError) as error:
@@ -94,12 +95,50 @@ def test_methods_that_assume_sums_refuse_max_and_min(method, aggregate):
 def test_what_each_method_accepts():
     accepts = {name: set(m.bag_rewards) for name, m in METHODS.items()}
     linear = {"sum", "mean", "discounted"}
-    for name in ("rrd", "rrd-unbiased", "diaster", "lrr"):
+    for name in ("rrd", "rrd-unbiased", "diaster", "lrr", "rbt", "rbt-nobidir", "rbt-nostate",
+                 "rbt-none"):
         assert accepts[name] == linear
     for name in ("oracle", "sac", "uniform", "ircr", "lirpg", "shaping", "rnd"):
         assert accepts[name] == linear | {"max", "min"}
-    for name in ("hc", "rbt", "rbt-nobidir", "rbt-nostate", "rbt-none"):
-        assert accepts[name] == {"sum"}
+    assert accepts["hc"] == {"sum"}
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.5])
+def test_rbt_discounted_bag_sums_weigh_each_bag_from_its_first_step(gamma):
+    import jax.numpy as jnp
+
+    from rlbr.methods import rbt
+
+    rng = np.random.default_rng(0)
+    values = rng.normal(size=(2, 12)).astype(np.float32)
+    mask = np.arange(12)[None] < np.array([[12], [9]])
+    lo, hi = np.array([[0, 3, 7], [2, 4, 0]]), np.array([[2, 6, 11], [8, 4, 0]])
+    got = np.asarray(rbt.discounted_bag_sums(jnp.asarray(values), jnp.asarray(mask),
+                                             jnp.asarray(lo), jnp.asarray(hi), gamma))
+    for b in range(2):
+        for k in range(3):
+            span = values[b, lo[b, k] : hi[b, k] + 1]
+            assert got[b, k] == pytest.approx((gamma ** np.arange(len(span)) * span).sum(),
+                                              rel=1e-5, abs=1e-6)
+    plain = rbt.bag_sums(jnp.asarray(values), jnp.asarray(mask), jnp.asarray(lo), jnp.asarray(hi))
+    one = rbt.discounted_bag_sums(jnp.asarray(values), jnp.asarray(mask), jnp.asarray(lo),
+                                  jnp.asarray(hi), 1.0)
+    np.testing.assert_allclose(one, plain, atol=1e-5)
+
+
+def test_rbt_reads_mean_labels_as_sums_and_discounted_ones_with_its_weights():
+    from test_methods import filled
+
+    buffer = filled("fixed:7")
+    windows = buffer.sample_windows(np.random.default_rng(0), 4, 16)
+    mean = make_method(TrainConfig(method="rbt", bags="fixed:7", bag_reward="mean"), 3, 1)
+    scaled = mean._as_sums(windows)
+    length = windows.bag_hi - windows.bag_lo + 1
+    np.testing.assert_allclose(scaled.bag_reward, windows.bag_reward * length)
+    discounted = make_method(TrainConfig(method="rbt", bags="fixed:7",
+                                         bag_reward="discounted:0.9"), 3, 1)
+    assert discounted.learner.bag_gamma == 0.9 and discounted._as_sums(windows) is windows
+    assert make_method(TrainConfig(method="rbt", bags="fixed:7"), 3, 1).learner.bag_gamma == 1.0
 
 
 def test_a_refusal_is_one_line_and_writes_nothing(tmp_path, capsys):

@@ -245,6 +245,8 @@ class RBTLearner(struct.PyTreeNode):
     velocities span orders of magnitude. Set from the data before the first gradient step."""
     model: RewardBagTransformer = struct.field(pytree_node=False)
     config: RBTConfig = struct.field(pytree_node=False)
+    bag_gamma: float = struct.field(pytree_node=False, default=1.0)
+    """G of --bag-reward discounted:G: a bag's Σ_B r̂ becomes Σ_B G^(t−b) r̂_t (1: the sum)."""
 
     @classmethod
     def create(cls, key: jax.Array, obs_dim: int, act_dim: int, config: RBTConfig,
@@ -297,6 +299,34 @@ def bag_sums(values: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array) -
     return jnp.take_along_axis(cs, hi + 1, axis=1) - jnp.take_along_axis(cs, lo, axis=1)
 
 
+def discounted_bag_sums(values: jax.Array, mask: jax.Array, lo: jax.Array, hi: jax.Array,
+                        gamma: float) -> jax.Array:
+    """Σ_{t=lo..hi} gamma^(t−lo) values_t, shaped as bag_sums, from one masked reverse
+    discounted cumulative sum Z_p = Σ_{t>=p} gamma^(t−p) v_t: Z[lo] − gamma^(hi−lo+1) Z[hi+1]
+    (no division by small powers of gamma)."""
+    trailing = (1,) * (values.ndim - 2)
+    mask = mask.reshape(*mask.shape, *trailing)
+    v = jnp.where(mask, values, 0.0)
+
+    def back(z, x):
+        z = x + gamma * z
+        return z, z
+
+    _, z = jax.lax.scan(back, jnp.zeros_like(v[:, 0]), jnp.swapaxes(v, 0, 1), reverse=True)
+    z = jnp.pad(jnp.swapaxes(z, 0, 1), ((0, 0), (0, 1)) + ((0, 0),) * len(trailing))
+    lo, hi = lo.reshape(*lo.shape, *trailing), hi.reshape(*hi.shape, *trailing)
+    decay = jnp.power(gamma, (hi - lo + 1).astype(values.dtype))
+    return jnp.take_along_axis(z, lo, axis=1) - decay * jnp.take_along_axis(z, hi + 1, axis=1)
+
+
+def learner_bag_sums(learner: RBTLearner, values: jax.Array, batch: dict) -> jax.Array:
+    """The bags' sums of `values` as the bag reward weighs them (learner.bag_gamma)."""
+    if learner.bag_gamma == 1.0:
+        return bag_sums(values, batch["mask"], batch["bag_lo"], batch["bag_hi"])
+    return discounted_bag_sums(values, batch["mask"], batch["bag_lo"], batch["bag_hi"],
+                               learner.bag_gamma)
+
+
 def forward(learner: RBTLearner, params, batch: dict, **kwargs):
     """The model on a batch of windows (as_batch), observations standardised."""
     return learner.model.apply(params, learner.normalize(batch["obs"]), batch["action"],
@@ -314,8 +344,7 @@ def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, determinis
     reward, next_obs = forward(learner, params, batch, deterministic=deterministic,
                                rngs={"dropout": key})
     bags, steps, bag_steps = real_counts(batch) if counts is None else counts
-    errors = jnp.square(bag_sums(reward, batch["mask"], batch["bag_lo"], batch["bag_hi"])
-                        - batch["bag_reward"])
+    errors = jnp.square(learner_bag_sums(learner, reward, batch) - batch["bag_reward"])
     if learner.config.length_weighted:
         errors = errors * (bag_steps / bags) / (batch["bag_hi"] - batch["bag_lo"] + 1)
     bag_loss = jnp.where(batch["bag_mask"], errors, 0.0).sum() / bags
@@ -414,7 +443,7 @@ def readout_sums(learner: RBTLearner, batch: dict) -> jax.Array:
     times [w, b]."""
     _, _, x = forward(learner, learner.params, batch, readout_input=True)
     x = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
-    return bag_sums(x, batch["mask"], batch["bag_lo"], batch["bag_hi"])
+    return learner_bag_sums(learner, x, batch)
 
 
 RIDGE_GRID = 10.0 ** np.arange(-6, 2)
@@ -501,9 +530,10 @@ class RBT(Uniform):
     """
 
     name = "rbt"
-    bag_rewards = ("sum",)
-    """Its bag loss (Σ_B r̂ − R(B))² assumes sums; the weighted form of methods-new.md §4.3 is
-    not built, so other aggregates are refused."""
+    bag_rewards = ("sum", "mean", "discounted")
+    """Linear aggregates (methods-new.md §4.3): the bag loss (and the least-squares readout)
+    becomes (Σ_B G^(t−b) r̂_t − R(B))² for discounted:G, and (Σ_B r̂ − |B|·R(B))² for mean;
+    max and min are refused."""
     bidirectional = True
     state_head = True
     metric_names = sac.METRIC_NAMES + TRAIN_METRICS + RECOVERY_METRICS
@@ -517,6 +547,8 @@ class RBT(Uniform):
         key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
         self.learner = RBTLearner.create(key, obs_dim, act_dim, self.rbt, self.bidirectional,
                                          self.state_head)
+        if self.bag_reward.kind == "discounted":
+            self.learner = self.learner.replace(bag_gamma=self.bag_reward.gamma)
         bound = parse_bags(config.bags).max_len or 1
         self.window = min(max(self.rbt.min_window, bound), self.rbt.max_episode_steps)
         self.trained = False
@@ -600,7 +632,7 @@ class RBT(Uniform):
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
             draw = buffer.pack_windows if c.pack else buffer.sample_windows
-            windows = draw(rng, n * c.batch_size, self.window)
+            windows = self._as_sums(draw(rng, n * c.batch_size, self.window))
             self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
@@ -610,11 +642,21 @@ class RBT(Uniform):
             self._solve_readout(buffer)
         return {k: v / steps for k, v in sums.items()}
 
+    def _as_sums(self, windows: Windows) -> Windows:
+        """The windows with mean labels R(B) read as the sums |B|·R(B) (other aggregates as
+        they are)."""
+        if self.bag_reward.kind != "mean":
+            return windows
+        length = windows.bag_hi - windows.bag_lo + 1
+        return dataclasses.replace(windows, bag_reward=(windows.bag_reward * length).astype(
+            np.float32))
+
     def _solve_readout(self, buffer: ReplayBuffer) -> None:
         c = self.rbt
         lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
         lo = max(lo, buffer.oldest)
         windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
+        windows = self._as_sums(windows)
         self.learner = solve_readout(self.learner, windows, c.relabel_batch)
         self.solved_step, self.solved_at = int(self.learner.step), buffer.settled
         self.solved_steps = buffer.settled - lo
