@@ -112,14 +112,16 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
     expected = {"table-a": 4 * 2 * 6 * 6, "table-b": 2 * 7 * 6, "table-c": 4 * 2 * 6 * 3,
                 "fixed-length": 8 * 7 * 7 * 6, "ablation": 4 * 4 * 6, "sensitivity": 3 * 3 * 3,
                 "case-study": 1, "sparse-baselines": 2 * 4 * 6, "cpu-example": 2 * 2 * 4 * 2,
-                "reward-norm": 4 * 5 * 2}
+                "reward-norm": 4 * 5 * 2, "bag-reward": 5 * 3 * 2,
+                "cpu-table-a": 4 * 8 * 3, "cpu-table-b": 2 * 8 * 3}
     specs = sorted((REPO / "experiments").glob("*.yaml"))
     assert {p.stem for p in specs} == set(expected)
     for path in specs:
         sweep = load_sweep(path, tmp_path)
         assert len(sweep.runs) == expected[path.stem], path
         assert {r.config.method for r in sweep.runs} <= set(METHODS)
-        if path.stem not in ("cpu-example", "reward-norm"):  # sized for a CPU
+        if path.stem not in ("cpu-example", "reward-norm", "bag-reward", "cpu-table-a",
+                             "cpu-table-b"):  # sized for a CPU
             assert {r.config.steps for r in sweep.runs} == {1_000_000}
             assert {r.config.profile for r in sweep.runs} == {"paper"}
 
@@ -151,6 +153,9 @@ BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps
     (BASE + "vary:\n  sac.gamma: [0.9, 0.9]\n", "7: vary.sac.gamma", "listed twice"),
     (BASE.replace("[uniform]", "[uniform, ircr]") + "vary:\n  reward_norm: [none, bag-rate]\n",
      "3: methods", "--reward-norm bag-rate applies to methods that train SAC"),
+    (BASE.replace("[uniform]", "[uniform, rrd]") + "vary:\n  bag_reward: [mean, max]\n",
+     "3: methods", "--bag-reward max: rrd assumes a weighted sum"),
+    (BASE + "overrides: {bag_reward: median}\n", "6: overrides", "unknown bag reward 'median'"),
     (BASE + "slurm:\n  partitionn: gpu\n", "7: slurm.partitionn", "unknown field"),
     (BASE + "envs: [Pendulum-v1\n", "7: ", "not valid YAML"),
 ])

@@ -251,7 +251,7 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
     from rlbr.bags import parse_bags
     from rlbr.envs import make_env
     from rlbr.methods import METHODS
-    from rlbr.train.loop import check_reward_norm, validate
+    from rlbr.train.loop import check_bag_reward, check_reward_norm, validate
 
     doc = _Doc(Path(spec))
     top = doc.mapping(doc.root, "")
@@ -354,6 +354,7 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         for method, node in methods:
             try:
                 check_reward_norm(config.reward_norm, method)
+                check_bag_reward(config.bag_reward, method)
             except RlbrError as e:
                 raise doc.error(node, "methods", str(e)) from None
         for (env, _), (bag, _), (method, _), (seed, _) in itertools.product(envs, bags, methods, seeds):
