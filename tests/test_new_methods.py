@@ -20,6 +20,7 @@ from rlbr.methods import diaster as dia
 from rlbr.methods import lrr, rrd
 from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig
+from resume_check import assert_resumes_exactly
 
 AGGREGATES = ["sum", "mean", "discounted:0.9"]
 
@@ -368,3 +369,23 @@ def test_trains_end_to_end(method, tmp_path):
     assert (run / "summary.json").exists()
     rows = (run / "train.csv").read_text().splitlines()
     assert len(rows) == 3 and "nan" not in rows[-1]
+
+
+def test_train_help_lists_every_method(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    for name in METHODS:
+        assert f" {name}," in text or f" {name} (" in text, name
+
+
+@pytest.mark.slow  # about 100 s on a busy core; the end-to-end run above covers the loop
+def test_diaster_resumes_exactly(tmp_path, monkeypatch):
+    config = dia.DiasterConfig(gru_dim=8, hidden_dims=(16,), interval=100, bags=4, psi_steps=3,
+                               phi_steps=3)
+    assert_resumes_exactly(tmp_path, monkeypatch, method="diaster", diaster=config)
+
+
+def test_lrr_resumes_exactly(tmp_path, monkeypatch):
+    config = lrr.LRRConfig(hidden_dims=(16,))
+    assert_resumes_exactly(tmp_path, monkeypatch, method="lrr", bag_reward="mean", lrr=config)

@@ -34,7 +34,8 @@ class TrainConfig:
     G-discounted sum from the bag's first step). Methods that assume sums refuse what they cannot
     read; oracle and evaluation always use the true step return."""
     method: str = "uniform"
-    """Reward redistribution method (see `rlbr.methods.METHODS`)."""
+    """Reward redistribution method: oracle, sac, uniform, ircr, rrd, rrd-unbiased, diaster, lrr,
+    rbt, rbt-nobidir, rbt-nostate, rbt-none, hc, rnd, shaping, lirpg (`rlbr.methods.METHODS`)."""
     reward_norm: typing.Literal["none", "bag-rate"] = "none"
     """none, or bag-rate: SAC sees each per-step label r as (r - m) / (M - m), with m and M the
     running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
