@@ -30,19 +30,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, Literal
+from typing import Literal
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 
 from rlbr.agents import sac
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.methods.diagnostics import RECOVERY_METRICS
-from rlbr.methods.rrd import OnTheFlyReward, pick_bags, whole_bags
+from rlbr.methods.rrd import OnTheFlyReward, RRDLearner, pick_bags, whole_bags
 
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -110,12 +109,8 @@ class GaussianReward(nn.Module):
         return self.distribution(obs, action)[0]
 
 
-class LRRLearner(struct.PyTreeNode):
-    params: Any
-    opt_state: optax.OptState
-    step: jax.Array
-    net: GaussianReward = struct.field(pytree_node=False)
-    config: LRRConfig = struct.field(pytree_node=False)
+class LRRLearner(RRDLearner):
+    """RRDLearner's state (params, Adam, step) around a GaussianReward; `net` gives μ to SAC."""
 
     @classmethod
     @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
@@ -127,10 +122,6 @@ class LRRLearner(struct.PyTreeNode):
         learner = cls(params=params, opt_state=None, step=jnp.zeros((), jnp.int32), net=net,
                       config=config)
         return learner.replace(opt_state=learner.tx.init(params))
-
-    @property
-    def tx(self) -> optax.GradientTransformation:
-        return optax.adam(self.config.lr)
 
 
 def loo_nll(mu: jax.Array, logvar: jax.Array, weight: jax.Array, mask: jax.Array,
