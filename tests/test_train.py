@@ -20,7 +20,9 @@ from rlbr.cli import main
 from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
 from rlbr.methods.base import restore_pytree
+from rlbr.methods.diaster import DiasterConfig
 from rlbr.methods.lirpg import LIRPGConfig
+from rlbr.methods.lrr import LRRConfig
 from rlbr.methods.rbt import RBTConfig
 from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved
 from rlbr.train.loop import _resumed_config, train
@@ -42,9 +44,15 @@ TINY_FLAGS = ["--env", "Pendulum-v1", "--bags", "fixed:20", "--steps", "1500",
               "--sac.hidden-dims", "32", "32", "--sac.batch-size", "32"]
 
 
+TINY_DIASTER = DiasterConfig(gru_dim=16, hidden_dims=(32,), interval=100, bags=8, psi_steps=10,
+                             phi_steps=10)
+TINY_LRR = LRRConfig(hidden_dims=(32, 32))
+
+
 def tiny(out: Path, **overrides) -> TrainConfig:
     return TrainConfig(**{**TINY, "out": str(out), "sac": TINY_SAC, "lirpg": TINY_LIRPG,
-                          "rbt": TINY_RBT, **overrides})
+                          "rbt": TINY_RBT, "diaster": TINY_DIASTER, "lrr": TINY_LRR,
+                          **overrides})
 
 
 def run_dir(config: TrainConfig) -> Path:
