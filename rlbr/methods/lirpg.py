@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import typing
 from typing import Any
 
@@ -47,7 +46,9 @@ import numpy as np
 import optax
 from flax import struct
 
-from rlbr.agents.networks import _dense
+from rlbr.agents.ppo import (GaussianPolicy, RunningStats, TanhMLP, ValueNet, clip_global_norm,
+                             clipped_surrogate, clipped_value_loss, gaussian_entropy, log_prob,
+                             reverse_recurrence, standardize)
 from rlbr.buffer import ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.methods.simple import BagEnd
@@ -55,7 +56,6 @@ from rlbr.methods.simple import BagEnd
 METRICS = ("critic_loss", "actor_loss", "extrinsic_critic_loss", "meta_loss", "intrinsic_reward",
            "approx_kl")
 """critic_loss is v_mix's PPO value loss; meta_loss the extrinsic PPO loss of π_θ'."""
-_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,41 +102,6 @@ class LIRPGConfig:
 # --------------------------------------------------------------------- networks
 
 
-class TanhMLP(nn.Module):
-    """[C]'s MLP: tanh hidden layers (orthogonal, gain √2), linear output of gain `out_gain`."""
-
-    hidden_dims: tuple[int, ...]
-    out_dim: int
-    out_gain: float = 1.0
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for features in self.hidden_dims:
-            x = jnp.tanh(_dense(features)(x))
-        return _dense(self.out_dim, self.out_gain)(x)
-
-
-class GaussianPolicy(nn.Module):
-    """Mean from a tanh MLP (output gain 0.01), state-independent log σ starting at 0; no tanh
-    squash ([C])."""
-
-    hidden_dims: tuple[int, ...]
-    act_dim: int
-
-    @nn.compact
-    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
-        return TanhMLP(self.hidden_dims, self.act_dim, 0.01)(obs), log_std
-
-
-class ValueNet(nn.Module):
-    hidden_dims: tuple[int, ...]
-
-    @nn.compact
-    def __call__(self, obs: jax.Array) -> jax.Array:
-        return TanhMLP(self.hidden_dims, 1)(obs)[..., 0]
-
-
 class IntrinsicReward(nn.Module):
     """r_in(s, a) = tanh(linear(MLP(concat(s, a)))) in [−1, 1] ([C])."""
 
@@ -147,30 +112,7 @@ class IntrinsicReward(nn.Module):
         return jnp.tanh(TanhMLP(self.hidden_dims, 1)(jnp.concatenate([obs, action], -1))[..., 0])
 
 
-def log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
-    return jnp.sum(-0.5 * jnp.square((action - mean) / jnp.exp(log_std)) - log_std
-                   - _HALF_LOG_2PI, axis=-1)
-
-
 # --------------------------------------------------------------------- state
-
-
-class RunningStats(struct.PyTreeNode):
-    """Running mean and variance, merged a batch at a time (VecNormalize's RunningMeanStd)."""
-
-    mean: jax.Array
-    var: jax.Array
-    count: jax.Array
-
-    @classmethod
-    def create(cls, shape: tuple[int, ...]) -> RunningStats:
-        return cls(jnp.zeros(shape), jnp.ones(shape), jnp.full((), 1e-4, jnp.float32))
-
-    def update(self, x: jax.Array) -> RunningStats:
-        mean, var, n = x.mean(0), x.var(0), x.shape[0]
-        delta, total = mean - self.mean, self.count + n
-        m2 = self.var * self.count + var * n + jnp.square(delta) * self.count * n / total
-        return RunningStats(self.mean + delta * n / total, m2 / total, total)
 
 
 class LIRPGAgent(struct.PyTreeNode):
@@ -242,39 +184,9 @@ class Rollout(struct.PyTreeNode):
 # --------------------------------------------------------------------- learner (pure JAX)
 
 
-def reverse_recurrence(x: jax.Array, trace: jax.Array) -> jax.Array:
-    """A_t = x_t + trace_t·A_{t+1}, A_N = 0, for all t at once: the rows of [C]'s COEF_MAT times x,
-    as a parallel scan over the affine maps A ↦ x_t + trace_t·A."""
-
-    def compose(later, earlier):
-        (d_later, x_later), (d_earlier, x_earlier) = later, earlier
-        return d_earlier * d_later, x_earlier + d_earlier * x_later
-
-    return jax.lax.associative_scan(compose, (trace, x), reverse=True)[1]
-
-
 def mixed_advantage(r_in: jax.Array, rollout: Rollout, c_in: float, c_ex: float) -> jax.Array:
     """GAE of r_mix = c_in·r_in + c_ex·r_ex with v_mix, over the whole rollout ([C] adv_mix)."""
     return reverse_recurrence(c_in * r_in + c_ex * rollout.r_ex + rollout.td_mix, rollout.trace)
-
-
-def standardize(x: jax.Array) -> jax.Array:
-    return (x - x.mean()) / (x.std() + 1e-8)
-
-
-def clipped_surrogate(logp: jax.Array, old_logp: jax.Array, adv: jax.Array, clip: float):
-    ratio = jnp.exp(logp - old_logp)
-    return jnp.maximum(-adv * ratio, -adv * jnp.clip(ratio, 1.0 - clip, 1.0 + clip)).mean()
-
-
-def clipped_value_loss(v: jax.Array, v_old: jax.Array, ret: jax.Array, clip: float):
-    v_clipped = v_old + jnp.clip(v - v_old, -clip, clip)
-    return 0.5 * jnp.maximum(jnp.square(v - ret), jnp.square(v_clipped - ret)).mean()
-
-
-def clip_global_norm(grads, max_norm: float):
-    norm = optax.tree.norm(grads)
-    return jax.tree.map(lambda g: g * max_norm / jnp.maximum(norm, max_norm), grads)
 
 
 def adam_step(agent: LIRPGAgent, grads):
@@ -301,7 +213,7 @@ def minibatch_step(agent: LIRPGAgent, rollout: Rollout, idx: jax.Array):
         actor = clipped_surrogate(logp, old_logp, standardize(adv), c.clip)
         critic = clipped_value_loss(agent.value.apply(theta["v"], obs), rollout.v_mix[idx],
                                     adv + rollout.v_mix[idx], c.clip)
-        entropy = jnp.sum(log_std + 0.5 + _HALF_LOG_2PI)
+        entropy = gaussian_entropy(log_std)
         kl = 0.5 * jnp.square(logp - old_logp).mean()
         return actor - c.ent_coef * entropy + c.vf_coef * critic, (actor, critic, kl)
 
