@@ -19,9 +19,9 @@ from rlbr.bench import BenchConfig, train_config
 from rlbr.cli import main
 from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
-from rlbr.methods.base import restore_pytree
 from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
+from rlbr.pytrees import restore_pytree
 from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved
 from rlbr.train.loop import _resumed_config, train
 from rlbr.train.rundir import read_csv, run_path

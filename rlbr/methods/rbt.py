@@ -49,10 +49,10 @@ from rlbr.agents import sac
 from rlbr.bags import parse_bags
 from rlbr.buffer import ReplayBuffer, Windows
 from rlbr.errors import RlbrError
-from rlbr.methods.base import restore_pytree
 from rlbr.methods.diagnostics import pearson, recovery
 from rlbr.methods.simple import Uniform
 from rlbr.methods.transformer import RewardBagTransformer, with_readout
+from rlbr.pytrees import restore_pytree
 
 INIT_STREAM = 5
 """Folded into the run seed for the model's initial key, apart from the agent's key."""

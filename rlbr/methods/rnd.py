@@ -37,8 +37,8 @@ from flax import serialization, struct
 
 from rlbr.agents import sac
 from rlbr.agents.networks import MLP
-from rlbr.methods.base import restore_pytree
 from rlbr.methods.simple import BagEnd
+from rlbr.pytrees import restore_pytree
 
 INIT_STREAM = 7
 """Folded into the run seed for the RND networks' initial key, apart from the agent's key."""

@@ -38,8 +38,9 @@ from flax import serialization, struct
 from rlbr.agents import sac
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.errors import RlbrError
-from rlbr.methods.base import Method, restore_pytree
+from rlbr.methods.base import Method
 from rlbr.methods.diagnostics import RECOVERY_METRICS, recovery
+from rlbr.pytrees import restore_pytree
 
 INIT_STREAM = 6
 """Folded into the run seed for the reward model's initial key, apart from the agent's key."""

@@ -23,7 +23,7 @@ from flax import serialization
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
-from rlbr.methods.base import restore_pytree
+from rlbr.pytrees import restore_pytree
 from rlbr.train.rundir import write_json
 
 FORMAT = 1
