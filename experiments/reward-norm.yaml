@@ -1,8 +1,8 @@
 # SAC's view of the labels: the methods whose agent is SAC on per-step labels, each as it is and
 # under --reward-norm bag-rate (ircr's running min-max map on the per-step scale), on Hopper
 # fixed:100 at the CPU budget of experiments/learning-hopper.yaml (benchmarks/results/reward-norm/).
-# ircr has its own map and is refused here. Each value gets its own tree, ="<V>"/Hopper-v5/...;
-# `rlbr report <out>` gives each method and value a column.
+# ircr has its own map and is refused here. Each value gets its own tree,
+# <out>/reward_norm="<V>"/Hopper-v5/...; `rlbr report <out>` gives each method and value a column.
 name: reward-norm
 envs: [Hopper-v5]
 bags: [fixed:100]
