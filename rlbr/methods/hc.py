@@ -82,12 +82,12 @@ class HCConfig:
     history: Literal["singleton", "gru"] = "singleton"
     """H's form: a sum of per-step b_φ ("singleton", the default: cheap and exact at any
     interval length) or a GRU over the interval so far ("gru", HC's RNN form; (3rd) has both).
-    The GRU's passes step through an interval's slots in sequence: on Hopper with fixed:100 its
-    loop cost 1.93x `uniform`'s here, the singleton's 1.42x (benchmarks/results/speed)."""
+    The GRU's passes step through an interval's slots in sequence, so it costs more, and it did
+    not learn better (benchmarks/results/hc-history/)."""
     hidden_dims: tuple[int, ...] = (128, 128)
     """b_φ MLP on concat(s, a), ReLU ([I]). §7.3 suggests the critic's 256-256; b_φ is a per-step
-    reward, a simpler function than a value, and it runs on `interval_steps` slots per batch: at
-    256-256 an HC update cost 1.65x a SAC update on Hopper here, at 128-128 1.25x."""
+    reward, a simpler function than a value, and it runs on `interval_steps` slots per batch, so
+    its width sets much of an HC update's cost (benchmarks/results/hc-history/)."""
     gru_width: int = 64
     """GRU state width of `history="gru"` ([I])."""
     reg_coef: float = 1.0
@@ -150,8 +150,7 @@ class RecurrentH(nn.Module):
     valid slots up to p, (s_j, a_j) each, from a zero state. Same shapes as SingletonH.
 
     The head reads out the mean reward of the steps read and n_p scales it to their sum, as the
-    singleton's sum scales: a bare head on a tanh-bounded state grew too slowly for bag rewards
-    of -1000s (Pendulum-v1 traj: H near -230 after 17k steps, the regulariser near 1.3e6)."""
+    singleton's sum scales, so H can reach bag rewards of any size from a tanh-bounded state."""
 
     width: int
 

@@ -28,8 +28,7 @@ the next `refresh_steps` of a rolling refresh that sweeps over every live settle
 refresh costs the same per round at any buffer size; a sweep takes size / refresh_steps rounds).
 The steps that settled since the previous round were labelled by the previous model as they
 settled; relabelling them at once gives the newest data the new model's r̂ rather than waiting
-for the sweep, for 72 ms per 1000 env steps (bench_relabel's "relabel new steps", under load:
-benchmarks/results/speed/relabel-1M.txt).
+for the sweep, at a small cost per round (benchmarks/results/speed/).
 `label` gives new steps the uniform share R(B)/|B| until the model is first trained and the
 model's r̂ afterwards, so SAC never sees unlabelled steps.
 """
@@ -72,24 +71,21 @@ class RBTConfig:
     mlp_ratio: int = 4
     """MLP inner width / width ([C]: 1024 / 256)."""
     dropout: float = 0.0
-    """Embedding, attention and residual dropout ([P][C]: 0.1). Ours is 0: on Hopper data it
-    gave the same held-out Pearson r and a lower bag-sum error after 800 steps, at less cost."""
+    """Embedding, attention and residual dropout ([P][C]: 0.1). Ours is 0: it recovered the
+    reward as well at less cost (benchmarks/results/rbt-ablations/)."""
     reward_temperature: float | None = None
     """q·k of the bidirectional layer is divided by this ([P]: sqrt(width); [C]: 1, unscaled);
     None: sqrt(width)."""
     self_bias: float = 10.0
     """Initial value of a learned logit on each step's attention to itself in the bidirectional
-    layer (ours; [P][C]: none, i.e. 0). It breaks the layer's flat optimum (transformer.py): on
-    Hopper data with fixed:100 bags, held-out r after 1000 steps was 0.58, 0.61, 0.89, 0.95 at
-    0, 2, 5, 10 (the MLP head of rbt-nobidir: 0.95)."""
+    layer (ours; [P][C]: none, i.e. 0). It breaks the layer's flat optimum (transformer.py);
+    measured in benchmarks/results/rbt-ablations/."""
     time_embedding: bool = False
     """Add the episode-timestep embedding to the tokens ([P][C]: yes; ours: no). Fixed-length
     bags start at multiples of their length, so the timestep also tells a step's place in its
     bag, and a model that reads it can split a bag's reward by place rather than by what
-    happened. On Hopper data without it held-out r was higher at every bag length (fixed:25
-    after 20k steps: 0.993 against 0.986, the linear anchor 0.991; fixed:100 after 40k: 0.990,
-    anchor 0.989), and on walker-walk; returns were level (benchmarks/results: reward-recovery,
-    learning). Runs saved before this field existed had it on (config.from_saved)."""
+    happened (benchmarks/results/rbt-ablations/). Runs saved before this field existed had it on
+    (config.from_saved)."""
     step_inputs: bool = True
     """The reward head also reads step t's standardised s_t, a_t, s_{t+1}, an MLP embedding of
     s_{t+1} and Gymnasium's terminated flag (ours; [P][C]: no; the paper profile has it off):
@@ -98,40 +94,29 @@ class RBTConfig:
     the causal outputs of step t can only predict through learned dynamics, and the step that
     ends an episode often differs (Hopper withholds its healthy bonus). r̂_t also gets a linear
     skip from step t's own inputs, which the bidirectional attention would mix with other steps'
-    (rbt-nobidir and rbt-none keep it beside their MLP head). With `least_squares_readout`,
-    held-out r on Hopper data was 1.0000, 0.9999 and 0.9956 at fixed:25, fixed:100 and whole
-    episodes (linear anchor 0.990; without step inputs, on another buffer, 0.974, 0.950, 0.920),
-    and 0.993, 0.983 on walker-walk at fixed:25 and fixed:100 (at lr 1e-3; without, at 3e-4,
-    0.989, 0.969; anchor 0.946, 0.844). Hopper's reward is linear in these inputs and the flag,
-    so there the solve does most of it. Returns at fixed:100 did not differ significantly:
-    Hopper 1028 against 688 without (five seeds, p = 0.12), walker-walk 626 against 642 (four
-    seeds, p = 0.90) (benchmarks/results: reward-recovery, learning). Runs saved before this
-    field existed had it off (config.from_saved)."""
+    (rbt-nobidir and rbt-none keep it beside their MLP head). With `least_squares_readout` they
+    let rbt recover rewards that are functions of the step's motion (benchmarks/results/
+    reward-recovery/, rbt-ablations/). Runs saved before this field existed had it off
+    (config.from_saved)."""
     beta: float = 1.0
     """Weight of the next-state loss ([C]: 1; [P]: unspecified)."""
     length_weighted: bool = False
     """Weight each bag's squared error by (mean bag length in the batch) / (its length) (ours;
     [P][C]: unweighted). Errors of independent steps add up, so a bag sum's error variance grows
     with its length and these are the least-squares weights; bags of one length keep weight 1.
-    On Hopper data with whole-episode bags (7..509 steps) held-out r after 2000 and 4000 steps
-    was 0.930 and 0.942 against 0.867 and 0.913 unweighted; with fixed:100 bags it was level
-    (0.963 both after 8000 steps; 0.974 against 0.976 after 16000)."""
+    It helps with bags of many lengths, e.g. whole episodes (benchmarks/results/rbt-ablations/)."""
     least_squares_readout: bool = True
     """Set r̂'s last affine map (the value column of the bidirectional layer; rbt-nobidir: the
     MLP head's output layer) to the exact minimum of the bag loss over the bags of the newest
     `readout_steps` live settled steps, given the rest of the network, before the first gradient
     step and after each fit (ours; [P][C]: no; the paper profile has it off). That loss is
     quadratic in the map, a weighted least squares on the bags' summed readout inputs, which
-    gradient steps approach slowly when bags are long: on walker-walk at fixed:100 the
-    gradient-trained map left r̂ noise while the walker lay on the floor (reward 0.02 a step,
-    nearly constant in a bag; r̂'s within-bag std 0.015-0.021) and two 100k-step runs ended at
-    75 and 50 (uniform 377, oracle 955); with the solve 814 and 499 (offline r 0.31 -> 0.81 on
-    that run's buffer). Hopper and Pendulum returns stayed level (five seeds each: 964 against
-    1183, p = 0.52; -156.8 both; benchmarks/results/learning). Gradient steps train the rest
-    with the map frozen: without that, held-out r fell from 0.98 to 0.70 in one 20-step round
-    after a solve (Adam moves every weight by about lr a step, however small its gradient); see
-    `lr` for the rate they need. Each solve is one forward pass over those steps, so
-    `readout_interval` and `readout_growth` say when a fit solves again."""
+    gradient steps approach slowly when bags are long and the reward varies little within them
+    (without the solve rbt did not learn walker-walk: benchmarks/results/rbt-ablations/).
+    Gradient steps train the rest with the map frozen, since Adam moves every weight by about lr
+    a step however small its gradient, and the solved map multiplies that; see `lr` for the rate
+    they need. Each solve is one forward pass over those steps, so `readout_interval` and
+    `readout_growth` say when a fit solves again."""
     readout_steps: int | None = 100_000
     """How many of the newest live settled steps that least squares takes (None: all); it costs
     one forward pass over them per fit."""
@@ -147,15 +132,12 @@ class RBTConfig:
     readout_growth: float = 0.1
     """Also solve again after a fit once the steps that settled since the last solve reach this
     fraction of the steps that solve took: often while the buffer is small and its data shift
-    fast, rarely later. With a map solved on the first 5000 steps and kept for 5 rounds, held-out
-    r in Hopper runs fell to 0.80 and 0.86 at 8k-9k steps (bag loss 28 at 7k)."""
+    fast (a map solved on the random steps goes stale on the policy's data), rarely later."""
     lr: float = 3e-4
     """Peak learning rate, reached after the linear warm-up ([P]: 1e-4). Under the solved
-    readout (`least_squares_readout`) 1e-3 was unstable: from a Hopper run's last checkpoint the
-    squared bag-sum error rose from 63 after a solve to 6276 in nine 20-step rounds, at 3e-4 it
-    stayed within 65-105 (benchmarks/probe_readout.py), and in Hopper runs rounds with a bag
-    loss above 500 fell from 18-51 of 96 to 1-4. With the map trained by gradient steps instead,
-    held-out r on Hopper data after 800 steps was 0.83, 0.86, 0.88 at 3e-4, 1e-3, 3e-3."""
+    readout (`least_squares_readout`) a larger rate is unstable, since the solved map amplifies
+    every step of the weights it reads (benchmarks/probe_readout.py; measured in
+    benchmarks/results/rbt-ablations/)."""
     weight_decay: float = 1e-4
     """AdamW weight decay on kernels and the timestep table ([P][C]: 1e-4)."""
     warmup_steps: int = 100
@@ -166,14 +148,13 @@ class RBTConfig:
     end_lr: float = 1e-5
     pack: bool = False
     """Lay training windows end to end, several to a row of W steps (ours;
-    rlbr.buffer.pack_windows), so that short windows do not leave most of a row as padding. On
-    Hopper data with whole-episode bags (W = 600, median episode 78 steps) rows were 12% real
-    alone and 91% packed: 2 packed rows held the 15 bags of 16 rows alone, at 176 ms per step
-    against 1655."""
+    rlbr.buffer.pack_windows), so that short windows do not leave most of a row as padding: with
+    whole-episode bags of episodes much shorter than the longest, a few packed rows hold the bags
+    of many (benchmarks/results/rbt-ablations/)."""
     batch_size: int = 16
     """Windows per gradient step, or rows of packed windows with `pack` ([P][C]: 64). A step's cost
-    is linear in it (on this CPU, fixed:100 windows: 92 ms at 16, 195 ms at 32); 16 keeps the
-    whole loop within 1.5x of `uniform`."""
+    is linear in it; 16 keeps the whole loop on a CPU within 1.5x of `uniform`'s
+    (benchmarks/results/speed/)."""
     min_window: int = 100
     """Shortest window, in steps, and the unit W grows by for whole-episode bags ([C]: train 500,
     relabel 100)."""
@@ -187,18 +168,17 @@ class RBTConfig:
     """Gradient steps per round (one jitted lax.scan): twice the paper's count, on windows of a
     quarter its batch."""
     refresh_steps: int | None = 10_000
-    """Live settled steps the rolling refresh relabels per round (None: all of them, as [C]).
-    10,000 cost about 0.4 s on this CPU; a 100k buffer is swept every 10 rounds, 1M every 100."""
+    """Live settled steps the rolling refresh relabels per round (None: all of them, as [C]): a
+    fixed cost per round at any buffer size; a 100k buffer is swept every 10 rounds, 1M every
+    100."""
     relabel_batch: int = 8
-    """Windows per forward pass when relabelling and solving the readout. On this CPU small
-    batches run faster per window: at a 200k-step buffer of fixed:100 bags, both cores busy,
-    a 10,000-step refresh took 276 ms at 8 against 640 ms at 64, a readout solve 3.0 s against
-    4.7 s (benchmarks/results/speed). The paper profile, meant for a GPU, keeps 64."""
+    """Windows per forward pass when relabelling and solving the readout. On a CPU small batches
+    run faster per window (benchmarks/results/speed/); the paper profile, meant for a GPU, keeps
+    64."""
     micro_batches: int = 1
     """Each gradient step's windows go through the model in this many sequential slices whose
-    gradients add up to the whole batch's (ours): activation memory falls n-fold. On this CPU the
-    paper profile's step (64 windows of 1000 tokens) asks for 18.5 GB at 1 and 2.3 GB at 8;
-    jax.checkpoint of the blocks saved nothing there."""
+    gradients add up to the whole batch's (ours): activation memory falls n-fold, which the paper
+    profile's step needs on a machine with less than ~24 GB (benchmarks/results/speed/)."""
 
 
 PAPER = RBTConfig(

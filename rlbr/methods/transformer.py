@@ -5,18 +5,15 @@ authors' code puts a_t first). Both heads read h_t = [out(s_t); out(a_t)], the t
 step t side by side: out(a_t) has seen s_0..s_t and a_0..a_t, everything r(s_t, a_t) and s_{t+1}
 depend on, and out(s_t) carries s_t's own embedding straight to the heads. With out(a_t) alone
 (the paper's "x_t aligned with a_t") s_t reaches the heads only through an attention hop that
-must be learned first: on a synthetic r = f(s_t, a_t) with per-step targets, 500 steps of a
-1-layer model left that head at Pearson 0.36 where h_t reached 0.98. In the authors' layout the
-state head reads a token that has not seen s_t at all (methods.md §6.7).
+must be learned first, which slows training (benchmarks/results/rbt-ablations/). In the authors'
+layout the state head reads a token that has not seen s_t at all (methods.md §6.7).
 
 The bidirectional layer's output r̂_t = Σ_l α_tl v_l has a flat optimum whenever a window
 holds a single bag (the usual case: windows stay inside one episode, and `traj` or `fixed:100`
 bags fill them): with uniform attention Σ_B r̂ = Σ_l v_l, so the loss is met while every r̂_t of
-the bag equals the window's mean value. On Hopper data with fixed:100 bags training left it
-slowly: held-out Pearson r 0.58 after 1000 steps, below the uniform share's 0.72. A learned
-logit on each step's attention to itself (`self_bias`, ours) starts the layer near r̂_t = v_t
-and lets training decide how much context to mix in (r 0.95 at the same budget). On i.i.d.
-synthetic bags of 20 that fill their windows, within-bag r was 0.91 with it and 0.80 without.
+the bag equals the window's mean value, and training leaves it slowly. A learned logit on each
+step's attention to itself (`self_bias`, ours) starts the layer near r̂_t = v_t and lets training
+decide how much context to mix in (measured in benchmarks/results/rbt-ablations/).
 
 Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention alone keeps it
 away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
