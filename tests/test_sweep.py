@@ -106,20 +106,25 @@ profile: paper
     assert load_sweep(path, steps=10_000).runs[0].config == small
 
 
+CPU_SPECS = ("cpu-example", "reward-norm", "cpu-table-a", "cpu-table-b", "learning-pendulum",
+             "learning-hopper", "learning-walker")
+
+
 def test_paper_specs_parse(tmp_path, monkeypatch):
     """Every spec under experiments/ expands to its grid; unregistered methods are set aside."""
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the DMC models' deprecation warnings to ./MUJOCO_LOG.TXT
     expected = {"table-a": 4 * 2 * 6 * 6, "table-b": 2 * 7 * 6, "table-c": 4 * 2 * 6 * 3,
                 "fixed-length": 8 * 7 * 7 * 6, "ablation": 4 * 4 * 6, "sensitivity": 3 * 3 * 3,
                 "case-study": 1, "sparse-baselines": 2 * 4 * 6, "cpu-example": 2 * 2 * 4 * 2,
-                "reward-norm": 4 * 5 * 2}
+                "reward-norm": 4 * 5 * 2, "cpu-table-a": 4 * 8 * 3, "cpu-table-b": 2 * 8 * 3,
+                "learning-pendulum": 10 * 5, "learning-hopper": 10 * 5, "learning-walker": 5 * 5}
     specs = sorted((REPO / "experiments").glob("*.yaml"))
     assert {p.stem for p in specs} == set(expected)
     for path in specs:
         sweep = load_sweep(path, tmp_path)
         assert len(sweep.runs) == expected[path.stem], path
         assert {r.config.method for r in sweep.runs} <= set(METHODS)
-        if path.stem not in ("cpu-example", "reward-norm"):  # sized for a CPU
+        if path.stem not in CPU_SPECS:  # sized for a CPU
             assert {r.config.steps for r in sweep.runs} == {1_000_000}
             assert {r.config.profile for r in sweep.runs} == {"paper"}
 
