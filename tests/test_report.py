@@ -1,5 +1,7 @@
-"""rlbr report: the paper's table from hand-made run directories with known final returns, the
-paired t-test bolding, runs that did not finish, the three formats and the figures."""
+"""rlbr report: the paper's table from hand-made run directories with known final returns (sample
+std, n, the paired t-test bolding, no bold for one seed), runs that did not finish, several sweep
+outputs in one folder, the peer's column, the three formats and the figures. The aggregate's
+statistics are in test_report_aggregate.py."""
 
 from __future__ import annotations
 
@@ -14,7 +16,9 @@ from scipy.stats import ttest_ind, ttest_rel
 
 from rlbr.cli import main
 from rlbr.errors import RlbrError
-from rlbr.experiments.report import gather, make_table, to_csv, to_latex, to_markdown
+from rlbr.experiments.report import make_tables
+from rlbr.experiments.runs import gather
+from rlbr.experiments.table import make_table, to_csv, to_latex, to_markdown
 
 BEST = [100.0, 110.0, 120.0, 130.0]
 CLOSE = [104.0, 100.0, 125.0, 124.0]  # lower mean, but the differences straddle 0
@@ -23,7 +27,8 @@ FAR = [50.0, 55.0, 52.0, 51.0]
 
 
 def make_run(root: Path, env: str, bags: str, method: str, seed: int, final: float | None,
-             status: str = "finished", steps: int = 1000, **settings) -> Path:
+             status: str = "finished", steps: int = 1000, random_return: float | None = None,
+             **settings) -> Path:
     """A run directory as the loop leaves it: spec.json, eval.csv (two evaluations, the last one
     `final`) and, unless unfinished, summary.json."""
     directory = root / env.replace(":", "_") / bags.replace(":", "_") / method / f"seed{seed}"
@@ -36,8 +41,11 @@ def make_run(root: Path, env: str, bags: str, method: str, seed: int, final: flo
         rows += [f"{steps // 2},{final / 2},1.0,{final / 2}", f"{steps},{final},1.0,{final}"]
     (directory / "eval.csv").write_text("\n".join(rows) + "\n")
     if status != "unfinished":
-        (directory / "summary.json").write_text(json.dumps(
-            {"status": status, "error": "non-finite reward nan at step 30" if status == "failed" else None}))
+        summary = {"status": status,
+                   "error": "non-finite reward nan at step 30" if status == "failed" else None}
+        if random_return is not None:
+            summary["random_return"] = random_return
+        (directory / "summary.json").write_text(json.dumps(summary))
     return directory
 
 
@@ -70,7 +78,8 @@ def test_paired_t_test_bolds_best_and_not_significantly_worse(runs):
     table = make_table(gather(runs), paper_order=True)
     assert table.columns == ["sac", "ircr", "rrd", "hc", "rbt"]
     hopper = {c: table.cells[("Hopper-v5", "narrow"), c] for c in table.columns}
-    assert hopper["rbt"].mean == pytest.approx(115.0) and hopper["rbt"].std == pytest.approx(np.std(BEST))
+    assert hopper["rbt"].mean == pytest.approx(115.0)
+    assert hopper["rbt"].std == pytest.approx(np.std(BEST, ddof=1)) and hopper["rbt"].n == 4
     # the hand-made numbers do what they are meant to: check them against scipy directly
     assert ttest_rel(BEST, CLOSE, alternative="greater").pvalue > 0.05
     assert ttest_rel(BEST, PAIRED, alternative="greater").pvalue < 0.05
@@ -86,8 +95,20 @@ def test_the_best_is_the_highest_mean_among_cells_with_results(runs):
     ant = {c: table.cells.get((("Ant-v5", "narrow"), c)) for c in table.columns}
     assert ant["rbt"].bold and ant["ircr"].bold  # identical returns on every seed: not worse
     assert ant["sac"].scores == {} and not ant["sac"].bold and ant["hc"] is None
-    broad = table.cells[("Ant-v5", "broad"), "rbt"]
-    assert broad.scores == {0: 7.0} and broad.seeds == 2 and broad.bold
+    broad = table.cells[("Ant-v5", "broad"), "rbt"]  # the only cell of its row, but one seed:
+    assert broad.scores == {0: 7.0} and broad.seeds == 2 and not broad.bold  # not bold
+    assert np.isnan(broad.std) and not broad.tested
+
+
+def test_one_seed_is_never_bold_even_when_its_mean_is_highest(tmp_path):
+    root = tmp_path / "runs"
+    make_run(root, "Hopper-v5", "narrow", "rbt", 0, 500.0)
+    for seed, final in enumerate([100.0, 104.0]):
+        make_run(root, "Hopper-v5", "narrow", "ircr", seed, final)
+    cells = make_table(gather(root)).cells
+    rbt, ircr = cells[("Hopper-v5", "narrow"), "rbt"], cells[("Hopper-v5", "narrow"), "ircr"]
+    assert not rbt.bold and rbt.n == 1
+    assert ircr.bold and ircr.n == 2 and ircr.std == pytest.approx(np.sqrt(8.0))  # ddof 1
 
 
 def test_markdown_marks_every_run_that_did_not_finish(runs):
@@ -95,12 +116,16 @@ def test_markdown_marks_every_run_that_did_not_finish(runs):
     lines = text.splitlines()
     assert "| env | bags | sac | ircr | rrd | hc | rbt |" in lines
     hopper = next(line for line in lines if line.startswith("| Hopper-v5 | narrow |"))
-    assert hopper.split(" | ")[2:] == ["52.00 (1.87)", "**113.25 (11.34)**", "113.95 (11.18)",
-                                       "90.00 (0.00) [1/4] ‡", "**115.00 (11.18)** |"]
+    assert hopper.split(" | ")[2:] == ["52.00 (2.16) n=4", "**113.25 (13.10)** n=4",
+                                       "113.95 (12.91) n=4", "90.00 (–) n=1/4 ‡",
+                                       "**115.00 (12.91)** n=4 |"]
     ant = next(line for line in lines if line.startswith("| Ant-v5 | narrow |"))
-    assert "— [0/2]" in ant and ant.endswith("| **10.00 (0.00)** |")
-    assert "| Ant-v5 | broad |" in text and "**7.00 (0.00)** [1/2]" in text
-    assert "last row of each finished run's eval.csv" in text and "one-sided paired t-test" in text
+    assert "— n=0/2" in ant and ant.endswith("| **10.00 (0.00)** n=2 |")
+    assert "| Ant-v5 | broad |" in text and "| 7.00 (–) n=1/2 ‡ |" in text
+    below = text[text.index("| Ant-v5 | broad |"):]  # what the numbers mean, under the table
+    assert "sample standard deviation over seeds, ddof 1" in below and "n: the seeds" in below
+    assert "last row of its eval.csv" in below and "one-sided paired t-test" in below
+    assert "A cell of one seed is never bold" in below
     assert "Not finished (6 runs):" in text
     assert "hc on Hopper-v5 narrow seed 2: failed: non-finite reward nan at step 30" in text
     assert "hc on Hopper-v5 narrow seed 1: unfinished at step 1000 of 1000" in text
@@ -111,8 +136,8 @@ def test_markdown_marks_every_run_that_did_not_finish(runs):
 def test_latex_and_csv(runs):
     table = make_table(gather(runs), paper_order=True)
     latex = to_latex(table, "Table A")
-    assert r"\textbf{115.00 (11.18)}" in latex and r"\textbf{113.25 (11.34)}" in latex
-    assert "113.95 (11.18) &" in latex and r"--- [0/2]" in latex and r"$^\ddagger$" in latex
+    assert r"\textbf{115.00 (12.91)} n=4" in latex and r"\textbf{113.25 (13.10)}" in latex
+    assert "113.95 (12.91) n=4 &" in latex and r"--- n=0/2" in latex and r"$^\ddagger$" in latex
     assert latex.count(r"\\") == 1 + len(table.rows)
     rows = list(csv.DictReader(io.StringIO(to_csv(table))))
     rrd = next(r for r in rows if r["env"] == "Hopper-v5" and r["method"] == "rrd")
@@ -123,17 +148,24 @@ def test_latex_and_csv(runs):
     assert broad["missing"] == "1" and broad["scores"] == "0:7"
 
 
+def sweep_with_variants(root: Path) -> None:
+    """A sweep manifest at root: its variants (root/<variant>/<env>/...) make one table."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "v.sweep.json").write_text(json.dumps({"name": "v", "runs": []}))
+
+
 def test_settings_that_differ_get_their_own_columns(tmp_path):
     root = tmp_path / "runs"
+    sweep_with_variants(root)
     for seed in range(2):
         make_run(root / "a", "Pendulum-v1", "traj", "uniform", seed, 1.0, steps=1000)
         make_run(root / "b", "Pendulum-v1", "traj", "uniform", seed, 2.0, steps=2000)
         make_run(root / "a", "Pendulum-v1", "traj", "sac", seed, 0.5, steps=1000)
     table = make_table(gather(root))
-    assert table.columns == ["sac", "uniform (steps=1000)", "uniform (steps=2000)"]
+    assert table.columns == ["sac", "uniform, 1k steps", "uniform, 2k steps"]
     row = ("Pendulum-v1", "traj")
-    assert table.cells[row, "uniform (steps=2000)"].bold  # 1 above the others on both seeds:
-    assert not table.cells[row, "uniform (steps=1000)"].bold  # no spread, so worse
+    assert table.cells[row, "uniform, 2k steps"].bold  # 1 above the others on both seeds:
+    assert not table.cells[row, "uniform, 1k steps"].bold  # no spread, so worse
     assert not table.cells[row, "sac"].bold
 
 
@@ -141,12 +173,13 @@ def test_settings_of_how_a_run_computes_share_a_column(tmp_path):
     """Windows per relabelling pass, gradient micro-batches and the checkpoint interval do not
     change what a run computes, so they do not split a method's column; its learning rate does."""
     root = tmp_path / "runs"
+    sweep_with_variants(root)
     how = [{"rbt": {"relabel_batch": 64, "micro_batches": 1}, "checkpoint_every": 20_000},
            {"rbt": {"relabel_batch": 8, "micro_batches": 2}, "checkpoint_every": 5_000}]
     for seed in range(2):
         make_run(root / "a", "Hopper-v5", "fixed:100", "rbt", seed, 1.0, **how[seed])
         make_run(root / "b", "Hopper-v5", "fixed:100", "rbt", seed, 2.0, rbt={"lr": 1e-3})
-    assert make_table(gather(root)).columns == ["rbt (rbt.lr=0.0003)", "rbt (rbt.lr=0.001)"]
+    assert make_table(gather(root)).columns == ["rbt, RBT lr 0.0003", "rbt, RBT lr 0.001"]
 
 
 def test_runs_linked_in_from_elsewhere_are_gathered_once(tmp_path):
@@ -180,7 +213,7 @@ def test_last_k_scores_each_run_by_its_last_evaluations(tmp_path, capsys):
     assert last3.cells[row, "rbt"].scores == {0: 40.0, 1: 110 / 3}
     assert last3.cells[row, "ircr"].scores == {0: 50.0, 1: 50.0}
     assert last3.cells[row, "ircr"].bold and not last3.cells[row, "rbt"].bold
-    assert "averaged over the last 3 evaluations" in to_markdown(last3, "t")
+    assert "averaged over its last 3 evaluations" in to_markdown(last3, "t")
     assert make_table(gather(root), last=10).cells[row, "rbt"].scores == {0: 40.0, 1: 110 / 3}
     with pytest.raises(RlbrError, match="--last must be at least 1"):
         make_table(gather(root), last=0)
@@ -211,7 +244,48 @@ def test_command_line_formats_and_plots(runs, tmp_path, capsys):
 
 
 def test_a_directory_without_runs_is_refused(tmp_path, capsys):
-    with pytest.raises(RlbrError, match="no run directories"):
+    """One line saying what was expected, a non-zero exit, nothing written."""
+    (tmp_path / "pendulum").mkdir()
+    (tmp_path / "pendulum" / "table.md").write_text("| a |\n")
+    with pytest.raises(RlbrError, match="no runs under"):
         gather(tmp_path)
+    assert main(["report", str(tmp_path), "--plots"]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and error.startswith("rlbr: error: no runs under")
+    assert "<env>/<bags>/<method>/seed<k>/ with spec.json and eval.csv" in error
+    assert not (tmp_path / "plots").exists()
     assert main(["report", str(tmp_path / "nowhere")]) == 2
     assert "is not a directory" in capsys.readouterr().err
+
+
+def test_several_sweep_outputs_give_a_table_each_and_the_peer_a_column(tmp_path, capsys):
+    """table-a/ and table-b/ each hold <out>/<env>/<bags>/<method>/seed<k>; the peer's dense
+    runs (sbx-sac) sit beside every row of their env, outside the bold test."""
+    root = tmp_path / "cpu-tables"
+    for seed in range(2):
+        make_run(root / "table-a", "Hopper-v5", "narrow", "oracle", seed, 100.0 + seed)
+        make_run(root / "table-a", "Hopper-v5", "narrow", "rbt", seed, 90.0 + seed, steps=2000)
+        make_run(root / "table-b", "dmc:reacher-hard", "traj", "oracle", seed, 50.0 + seed)
+        make_run(root / "table-b", "dmc:reacher-hard", "traj", "rbt", seed, 40.0 + seed)
+        make_run(root / "peer", "Hopper-v5", "dense", "sbx-sac", seed, 500.0 + seed)
+    tables = make_tables(root, gather(root))
+    assert [(t.title, t.rows) for t in tables] == [
+        ("table-a", [("Hopper-v5", "narrow")]), ("table-b", [("dmc:reacher-hard", "traj")])]
+    a, b = tables
+    assert a.columns == ["oracle", "rbt", "sbx SAC (dense)"]  # steps differ across groups only
+    assert b.columns == ["oracle", "rbt"]
+    peer = a.cells[("Hopper-v5", "narrow"), "sbx SAC (dense)"]
+    assert peer.scores == {0: 500.0, 1: 501.0} and peer.reference and not peer.bold
+    assert a.cells[("Hopper-v5", "narrow"), "oracle"].bold
+    assert main(["report", str(root)]) == 0
+    text = capsys.readouterr().out
+    assert "**table-a.**" in text and "**table-b.**" in text
+    assert "| Hopper-v5 | narrow | **100.50 (0.71)** n=2 | 90.50 (0.71) n=2 | 500.50 (0.71) n=2 |" in text
+    assert "sbx SAC (dense): SAC of the sbx library" in text
+    rows = list(csv.DictReader(io.StringIO(to_csv(tables))))
+    assert [(r["group"], r["method"]) for r in rows] == [
+        ("table-a", "oracle"), ("table-a", "rbt"), ("table-a", "sbx SAC (dense)"),
+        ("table-b", "oracle"), ("table-b", "rbt")]
+    only_peer = make_tables(root / "peer", gather(root / "peer"))  # the peer's folder alone
+    assert only_peer[0].rows == [("Hopper-v5", "dense")]
+    assert only_peer[0].cells[("Hopper-v5", "dense"), "sbx SAC (dense)"].bold
