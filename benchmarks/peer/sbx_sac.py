@@ -69,6 +69,7 @@ def train(env_id: str, seed: int, steps: int, eval_every: int, eval_episodes: in
     """One run (module docstring); returns its summary."""
     import gymnasium as gym
     from sbx import SAC
+    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     directory = run_dir(out, env_id, seed)
@@ -86,7 +87,7 @@ def train(env_id: str, seed: int, steps: int, eval_every: int, eval_episodes: in
         csv.writer(f).writerow(EVAL_COLUMNS)
 
     model = SAC("MlpPolicy", gym.make(env_id), learning_starts=LEARNING_STARTS, seed=seed, verbose=0)
-    eval_env = DummyVecEnv([lambda: gym.make(env_id)])
+    eval_env = DummyVecEnv([lambda: Monitor(gym.make(env_id))])  # Monitor: the episodes' true returns
     eval_env.seed(seed + 10_000)
     start, step, last = time.perf_counter(), 0, float("nan")
     while step < steps:

@@ -201,7 +201,14 @@ def _md(header, rows) -> list[str]:
             *("| " + " | ".join(r) + " |" for r in rows)]
 
 
+def _nothing(agg: Aggregate) -> str:
+    return ("Aggregate over tasks: no task to aggregate, since every task was left out ("
+            + "; ".join(agg.left_out) + ").")
+
+
 def to_markdown(agg: Aggregate) -> str:
+    if not agg.tasks:
+        return _nothing(agg) + "\n"
     out = ["**Aggregate over tasks (normalised scores).**", "", *_md(*_rows(agg)), "",
            "**Probability of improvement.**", "", *_md(*_improvement_rows(agg)), "", *notes(agg)]
     return "\n".join(out) + "\n"
@@ -216,6 +223,8 @@ def _tex_table(caption: str, header, rows) -> list[str]:
 
 
 def to_latex(agg: Aggregate) -> str:
+    if not agg.tasks:
+        return f"% {tex(_nothing(agg))}\n"
     text = " ".join(notes(agg))
     out = [*_tex_table(f"Aggregate over tasks (normalised scores). {text}", *_rows(agg)),
            *_tex_table("Probability of improvement P(row > column), with 95% bootstrap intervals.",

@@ -224,7 +224,7 @@ def plot_aggregate(agg: Aggregate, out_dir: Path) -> list[Path]:
         algorithms=order, colors=colors, xlabel="normalised score (1 = oracle)",
         subfigure_width=4.0, row_height=0.45)
     fig.suptitle(f"{len(agg.tasks)} tasks: 95% stratified bootstrap intervals ({agg.reps} resamples)",
-                 y=1.02)
+                 y=1.12)
     paths = [_save_wide(fig, out_dir / "aggregate-intervals.png")]
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -245,9 +245,10 @@ def plot_aggregate(agg: Aggregate, out_dir: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(5.5, 0.5 * len(pairs) + 1.5))
         plot_utils.plot_probability_of_improvement(
             pairs, cis, ax=ax, colors=[colors[p.split(",")[1]] for p in pairs],
-            xlabel=f"P({best} > Y)", left_ylabel="", right_ylabel="Algorithm Y")
-        ax.set_title(f"Probability of improvement of {best}\n(highest IQM but the references)")
-        paths.append(_save(fig, out_dir / "probability-of-improvement.png"))
+            xlabel=f"P({best} > Y)", left_ylabel="", right_ylabel="")
+        ax.set_title(f"Probability of improvement of {best} over Y\n"
+                     "(highest IQM, oracle and peer aside; 95% bootstrap intervals)", pad=12)
+        paths.append(_save_wide(fig, out_dir / "probability-of-improvement.png"))
     return paths
 
 
