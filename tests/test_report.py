@@ -280,7 +280,8 @@ def test_several_sweep_outputs_give_a_table_each_and_the_peer_a_column(tmp_path,
     assert main(["report", str(root)]) == 0
     text = capsys.readouterr().out
     assert "**table-a.**" in text and "**table-b.**" in text
-    assert "| Hopper-v5 | narrow | **100.50 (0.71)** n=2 | 90.50 (0.71) n=2 | 500.50 (0.71) n=2 |" in text
+    assert ("| Hopper-v5 | narrow | **100.50 (0.71)** n=2 | 90.50 (0.71) n=2 "
+            "| 500.50 (0.71) n=2 |") in text
     assert "sbx SAC (dense): SAC of the sbx library" in text
     rows = list(csv.DictReader(io.StringIO(to_csv(tables))))
     assert [(r["group"], r["method"]) for r in rows] == [

@@ -48,13 +48,12 @@ def write_json(path: Path, obj) -> None:
 
 
 def versions() -> dict[str, str]:
-    found = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for name in PACKAGES:
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "absent"
-    return found
+    """Python, the platform and the packages the run depends on (this venv is not rlbr's, so
+    rlbr's own spec writer is not imported here)."""
+    key = lambda name: name.lower().replace("_", "-")  # noqa: E731
+    installed = {key(d.metadata["Name"]): d.version for d in metadata.distributions()}
+    return {"python": sys.version.split()[0], "platform": platform.platform(),
+            **{name: installed.get(key(name), "absent") for name in PACKAGES}}
 
 
 def evaluate(model, env, episodes: int) -> list[float]:
@@ -65,7 +64,8 @@ def evaluate(model, env, episodes: int) -> list[float]:
     return [float(r) for r in returns]
 
 
-def train(env_id: str, seed: int, steps: int, eval_every: int, eval_episodes: int, out: str) -> dict:
+def train(env_id: str, seed: int, steps: int, eval_every: int, eval_episodes: int,
+          out: str) -> dict:
     """One run (module docstring); returns its summary."""
     import gymnasium as gym
     from sbx import SAC
@@ -86,8 +86,10 @@ def train(env_id: str, seed: int, steps: int, eval_every: int, eval_episodes: in
     with open(directory / "eval.csv", "w", newline="") as f:  # an unfinished run starts over
         csv.writer(f).writerow(EVAL_COLUMNS)
 
-    model = SAC("MlpPolicy", gym.make(env_id), learning_starts=LEARNING_STARTS, seed=seed, verbose=0)
-    eval_env = DummyVecEnv([lambda: Monitor(gym.make(env_id))])  # Monitor: the episodes' true returns
+    model = SAC("MlpPolicy", gym.make(env_id), learning_starts=LEARNING_STARTS, seed=seed,
+                verbose=0)
+    # Monitor records the episodes' true returns, which evaluate_policy then reports
+    eval_env = DummyVecEnv([lambda: Monitor(gym.make(env_id))])
     eval_env.seed(seed + 10_000)
     start, step, last = time.perf_counter(), 0, float("nan")
     while step < steps:

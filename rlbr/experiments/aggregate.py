@@ -15,9 +15,9 @@ tau, with its bootstrap band), and for every pair of methods the probability of 
 P(X > Y) (the Mann-Whitney U statistic per task, averaged over the tasks both have);
 P(Y > X) = 1 - P(X > Y). Its independent stratified bootstrap interval is computed for the pairs
 of the best method (highest IQM, the oracle and the peer aside): scipy's Mann-Whitney test costs
-about a millisecond a task, so intervals of every pair would take many minutes. The bootstrap draws from
-numpy's global generator, which rliable uses: it is seeded with SEED before each estimate, so the
-report is the same on every call.
+about a millisecond a task, so intervals of every pair would take many minutes. The bootstrap
+draws from numpy's global generator, which rliable uses: it is seeded with SEED before each
+estimate, so the report is the same on every call.
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ def normalise(tables: list[Table]) -> Aggregate:
             oracles = [c for c in table.columns if table.column_method(c) == "oracle"
                        and (row, c) in table.cells and table.cells[row, c].scores]
             if len(oracles) != 1:
-                left_out.append(f"{name}: {'no finished oracle run' if not oracles else 'several oracle settings'}")
+                why = "several oracle settings" if oracles else "no finished oracle run"
+                left_out.append(f"{name}: {why}")
                 continue
             randoms = [r.random_return for r in table.records
                        if r.row == row and r.random_return is not None]
@@ -118,21 +119,26 @@ def estimate(aggregate: Aggregate, reps: int = REPS) -> Aggregate:
         np.random.seed(SEED)
         point, ci = library.get_interval_estimates({method: scores}, iqm_and_mean, reps=reps)
         aggregate.interval[method] = np.vstack([point[method], ci[method]])
-    every = np.concatenate([s.ravel() for s in aggregate.scores.values()]) if aggregate.scores else np.zeros(1)
+    every = np.concatenate([s.ravel() for s in aggregate.scores.values()] or [np.zeros(1)])
     low, high = min(0.0, np.floor(every.min() * 4) / 4), max(1.5, np.ceil(every.max() * 4) / 4)
     aggregate.taus = np.round(np.arange(low, high + 1e-9, 0.05), 6)
     for method, scores in aggregate.scores.items():
         np.random.seed(SEED)
-        profile, ci = library.create_performance_profile({method: scores}, aggregate.taus, reps=reps)
+        profile, ci = library.create_performance_profile({method: scores}, aggregate.taus,
+                                                         reps=reps)
         aggregate.profiles[method], aggregate.profile_cis[method] = profile[method], ci[method]
-    contenders = [m for m in aggregate.methods if m not in aggregate.references] or aggregate.methods
+    contenders = ([m for m in aggregate.methods if m not in aggregate.references]
+                  or aggregate.methods)
     aggregate.best = max(contenders, key=lambda m: aggregate.interval[m][0, 0], default="")
     for x, y in itertools.combinations(aggregate.methods, 2):
         common = sorted(set(aggregate.method_tasks[x]) & set(aggregate.method_tasks[y]))
         if not common:
             continue
-        pick = lambda m: aggregate.scores[m][:, [aggregate.method_tasks[m].index(t) for t in common]]  # noqa: E731
-        p, lower, upper = float(metrics.probability_of_improvement(pick(x), pick(y))), np.nan, np.nan
+        def pick(m: str) -> np.ndarray:
+            return aggregate.scores[m][:, [aggregate.method_tasks[m].index(t) for t in common]]
+
+        p = float(metrics.probability_of_improvement(pick(x), pick(y)))
+        lower = upper = np.nan
         if aggregate.best in (x, y):
             np.random.seed(SEED)
             _, ci = library.get_interval_estimates(
@@ -174,7 +180,8 @@ def notes(agg: Aggregate) -> list[str]:
              "P(X > Y): the probability that a run of X scores above a run of Y on the same task "
              "(Mann-Whitney U over seeds, averaged over the tasks both have); for the best method "
              f"({agg.best}: highest IQM, oracle and peer aside) with its 95% stratified bootstrap "
-             "interval (same resamples and seed): an interval that excludes 0.5 says the two differ."]
+             "interval (same resamples and seed): an interval that excludes 0.5 says the two "
+             "differ."]
     if agg.left_out:
         lines.append("Left out: " + "; ".join(agg.left_out) + ".")
     return lines
@@ -191,7 +198,7 @@ def _rows(agg: Aggregate) -> tuple[list[str], list[list[str]]]:
 
 def _improvement_rows(agg: Aggregate) -> tuple[list[str], list[list[str]]]:
     header = ["P(row > column)", *agg.methods]
-    rows = [[x, *("" if x == y or (x, y) not in agg.improvement else _interval(agg.improvement[x, y])
+    rows = [[x, *(_interval(agg.improvement[x, y]) if (x, y) in agg.improvement else ""
                   for y in agg.methods)] for x in agg.methods]
     return header, rows
 
@@ -245,7 +252,8 @@ def to_csv(agg: Aggregate) -> str:
         for k, name in enumerate(("iqm", "mean")):
             writer.writerow([name, m, "", *map(_num, agg.interval[m][:, k]), *size])
         for tau in TAUS:
-            writer.writerow([f"profile>{tau:g}", m, "", *map(_num, _profile_at(agg, m, tau)), *size])
+            writer.writerow([f"profile>{tau:g}", m, "", *map(_num, _profile_at(agg, m, tau)),
+                             *size])
     for (x, y), values in agg.improvement.items():
         writer.writerow(["p_improvement", x, y, *map(_num, values), "", ""])
     return buffer.getvalue()

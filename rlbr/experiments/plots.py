@@ -155,7 +155,8 @@ def bag_length(table: Table, out_dir: Path, colors: dict[str, str], prefix: str 
 def ablation(table: Table, out_dir: Path, colors: dict[str, str], prefix: str = "") -> list[Path]:
     variants = [c for c in table.columns if table.column_method(c) in RBT_VARIANTS]
     rows = [row for row in table.rows
-            if sum(bool(table.cells.get((row, c)) and table.cells[row, c].scores) for c in variants) >= 2]
+            if sum(bool(table.cells.get((row, c)) and table.cells[row, c].scores)
+                   for c in variants) >= 2]
     if not rows:
         return []
     fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(rows) * len(variants) / 2), 4.0))
@@ -223,8 +224,8 @@ def plot_aggregate(agg: Aggregate, out_dir: Path) -> list[Path]:
         {m: agg.interval[m][1:] for m in agg.methods}, metric_names=["IQM", "Mean"],
         algorithms=order, colors=colors, xlabel="normalised score (1 = oracle)",
         subfigure_width=4.0, row_height=0.45)
-    fig.suptitle(f"{len(agg.tasks)} tasks: 95% stratified bootstrap intervals ({agg.reps} resamples)",
-                 y=1.12)
+    fig.suptitle(f"{len(agg.tasks)} tasks: 95% stratified bootstrap intervals "
+                 f"({agg.reps} resamples)", y=1.12)
     paths = [_save_wide(fig, out_dir / "aggregate-intervals.png")]
 
     fig, ax = plt.subplots(figsize=(7, 4.5))

@@ -254,7 +254,8 @@ def csv_rows(table: Table) -> list[list]:
             if cell is None:
                 continue
             group = table.runs(row, column)
-            count = {s: sum(r.status == s for r in group) for s in ("failed", "unfinished", "missing")}
+            count = {s: sum(r.status == s for r in group)
+                     for s in ("failed", "unfinished", "missing")}
             rows.append([*row, column, f"{cell.mean:.6g}" if cell.scores else "",
                          f"{cell.std:.6g}" if cell.n > 1 else "", cell.n, cell.seeds,
                          int(cell.bold), int(cell.tested), count["failed"], count["unfinished"],
