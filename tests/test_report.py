@@ -290,3 +290,17 @@ def test_several_sweep_outputs_give_a_table_each_and_the_peer_a_column(tmp_path,
     only_peer = make_tables(root / "peer", gather(root / "peer"))  # the peer's folder alone
     assert only_peer[0].rows == [("Hopper-v5", "dense")]
     assert only_peer[0].cells[("Hopper-v5", "dense"), "sbx SAC (dense)"].bold
+
+
+def test_run_directories_kept_elsewhere_are_grouped_by_their_folder(tmp_path):
+    """Runs copied into folders of their own (probe-a/seed0, ...) make a table per folder, so a
+    results tree of several studies is not one wide table."""
+    root = tmp_path / "learning"
+    for study, steps in (("probe-a", 1000), ("probe-b", 2000)):
+        for seed in range(2):
+            run = make_run(tmp_path / "store" / study, "Hopper-v5", "fixed:100", "rbt", seed,
+                           1.0 + seed, steps=steps)
+            (root / study).mkdir(parents=True, exist_ok=True)
+            run.rename(root / study / f"rbt-seed{seed}")
+    tables = make_tables(root, gather(root))
+    assert [(t.title, t.columns) for t in tables] == [("probe-a", ["rbt"]), ("probe-b", ["rbt"])]

@@ -114,15 +114,17 @@ def find_files(root: Path, pattern: str) -> list[Path]:
     return sorted(found)
 
 
-def _group(root: Path, path: Path, sweeps: list[Path]) -> str:
+def _group(root: Path, path: Path, sweeps: list[Path], config: dict) -> str:
     """The sweep output a run belongs to, relative to root: the deepest folder above it that
     holds a sweep manifest (a sweep's variants, `<out>/<variant>/<env>/...`, stay together),
-    else `<out>` of `<out>/<env>/<bags>/<method>/seed<k>`."""
+    else `<out>` of `<out>/<env>/<bags>/<method>/seed<k>`, else (a run directory kept
+    elsewhere than rlbr puts it) the folder that holds it."""
     parts = Path(os.path.relpath(path, root)).parts
     above = [s for s in sweeps if parts[:len(s.parts)] == s.parts and len(s.parts) < len(parts)]
     if above:
         return "/".join(max(above, key=lambda s: len(s.parts)).parts)
-    return "/".join(parts[:-4]) if len(parts) > 4 else ""
+    layout = parts[-2:] == (config.get("method"), f"seed{config.get('seed')}")
+    return "/".join(parts[:-4] if layout else parts[:-1])
 
 
 def gather(root: Path) -> list[RunRecord]:
@@ -142,13 +144,15 @@ def gather(root: Path) -> list[RunRecord]:
             if directory not in records:
                 records[directory] = (read_run(directory, spec["config"]) if spec
                                       else RunRecord(directory, entry["config"], "missing"))
-                records[directory].group = _group(root, path, sweeps)
+                records[directory].group = _group(root, path, sweeps,
+                                                    records[directory].config)
     for spec_file in find_files(root, "spec.json"):
         directory = spec_file.parent.resolve()
         spec = _read_json(spec_file)
         if directory not in records and spec and "config" in spec:
             records[directory] = read_run(directory, spec["config"])
-            records[directory].group = _group(root, spec_file.parent, sweeps)
+            records[directory].group = _group(root, spec_file.parent, sweeps,
+                                                    spec["config"])
     if not records:
         raise RlbrError(f"no runs under {root}: expected run directories {LAYOUT} "
                         f"(as `rlbr train` or `rlbr sweep` write them), or a sweep manifest")
@@ -184,6 +188,8 @@ def _value_words(value: str) -> str:
         return value
     if isinstance(value, bool):
         return "on" if value else "off"
+    if value is None:
+        return "none"
     if isinstance(value, int) and value >= 1000 and value % 1000 == 0:
         return f"{value // 1000}M" if value % 1_000_000 == 0 else f"{value // 1000}k"
     return str(value)
