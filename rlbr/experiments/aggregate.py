@@ -178,10 +178,10 @@ def notes(agg: Aggregate) -> list[str]:
              f"runs: the seeds that finished every task of the method, times its tasks. "
              f"P(score > τ): the performance profile at τ, the fraction of runs above it.",
              "P(X > Y): the probability that a run of X scores above a run of Y on the same task "
-             "(Mann-Whitney U over seeds, averaged over the tasks both have); for the best method "
-             f"({agg.best}: highest IQM, oracle and peer aside) with its 95% stratified bootstrap "
-             "interval (same resamples and seed): an interval that excludes 0.5 says the two "
-             "differ."]
+             "(Mann-Whitney U over seeds, averaged over the tasks both have); in the pairs of "
+             f"{agg.best} (the highest IQM other than the oracle's and the peer's, where there is "
+             "one) with its 95% stratified bootstrap interval (same resamples and seed): an "
+             "interval that excludes 0.5 says the two differ."]
     if agg.left_out:
         lines.append("Left out: " + "; ".join(agg.left_out) + ".")
     return lines
