@@ -69,7 +69,14 @@ def cmd_bench(args: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "sweep": cmd_sweep, "report": cmd_report, "bench": cmd_bench}
+def cmd_redistribute(args: list[str]) -> int:
+    from rlbr.offline.command import cmd_redistribute as redistribute
+
+    return redistribute(args)
+
+
+COMMANDS = {"train": cmd_train, "sweep": cmd_sweep, "report": cmd_report, "bench": cmd_bench,
+            "redistribute": cmd_redistribute}
 
 
 def main(argv: list[str] | None = None) -> int:

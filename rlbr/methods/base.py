@@ -52,6 +52,10 @@ class Method:
     only after them (off-policy learners); an on-policy learner (LIRPG) acts on-policy from step 0."""
     normalisable: ClassVar[bool] = True
     """Whether --reward-norm applies: the agent is SAC on the method's per-step labels."""
+    redistributes: ClassVar[bool] = False
+    """Whether the method turns bags into a per-step reward from logged steps alone, with no
+    agent and no environment: what rlbr.offline (`rlbr redistribute`) fits. Such a method's r̂
+    is `predict` where it learns one, else the label it writes."""
 
     def __init__(self, config, obs_dim: int, act_dim: int):
         self.config = config
@@ -81,6 +85,17 @@ class Method:
     def predict(self, buffer: ReplayBuffer, lo: int, hi: int) -> np.ndarray | None:
         """The learned r̂ of the live settled absolute steps [lo, hi), for diagnostics and the
         case-study plot; None for methods that learn no per-step reward."""
+        return None
+
+    def fit_bags(self, buffer: ReplayBuffer, rng: np.random.Generator,
+                 steps: int) -> dict[str, float]:
+        """Offline (rlbr.offline): `steps` gradient steps of the reward model on the buffer's
+        settled bags, nothing else; returns mean metrics. Methods that only label have none."""
+        return {}
+
+    def predict_std(self, buffer: ReplayBuffer, lo: int, hi: int) -> np.ndarray | None:
+        """The standard deviation of r̂ on the live settled absolute steps [lo, hi), for methods
+        whose model has one (it becomes `reward_std` of rlbr redistribute); None otherwise."""
         return None
 
     def reward_affine(self) -> tuple[float, float]:

@@ -18,6 +18,7 @@ from rlbr.methods.base import Method, RunningRange
 class IRCR(Method):
     name = "ircr"
     normalisable = False  # it has its own normaliser, of R(B)
+    redistributes = True
 
     def __init__(self, config, obs_dim, act_dim):
         super().__init__(config, obs_dim, act_dim)

@@ -587,6 +587,9 @@ class RBT(Uniform):
             self._solve_readout(buffer)
         return {k: v / steps for k, v in sums.items()}
 
+    def fit_bags(self, buffer, rng, steps):
+        return self.fit(buffer, rng, steps)
+
     def _solve_readout(self, buffer: ReplayBuffer) -> None:
         c = self.rbt
         lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps

@@ -252,6 +252,7 @@ class RRD(Method):
     and `config.seed`."""
 
     name = "rrd"
+    redistributes = True
     metric_names = sac.METRIC_NAMES + ("rrd_loss",) + RECOVERY_METRICS
 
     def __init__(self, config, obs_dim: int, act_dim: int):
@@ -290,6 +291,9 @@ class RRD(Method):
             self.learner, metrics = update(self.learner, batches)
             total += float(metrics["rrd_loss"]) * n
         return {"rrd_loss": total / steps}
+
+    def fit_bags(self, buffer, rng, steps):
+        return self.fit(buffer, settled_bags(buffer), rng, steps)
 
     def recovery(self, buffer: ReplayBuffer, table: BagTable) -> dict[str, float]:
         """The diagnostics on the latest `recovery_steps` settled steps: recent steps that the

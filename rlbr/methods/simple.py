@@ -38,6 +38,7 @@ class BagEnd(Method):
 
 class Uniform(Method):
     name = "uniform"
+    redistributes = True
 
     def label(self, buffer, bags, lo, hi):
         idx, segment = buffer.bag_steps(bags.id)

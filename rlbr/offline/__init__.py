@@ -1,0 +1,13 @@
+"""Offline redistribution: fit a method on logged steps with bag rewards, without an
+environment (`rlbr redistribute`; design.md, "Offline redistribution").
+
+    data = rlbr.offline.load("log.npz", bags="fixed:100")   # or logged_data(arrays...)
+    model = rlbr.offline.fit("rbt", data, steps=1000, seed=0)
+    reward_hat, reward_std, bag_sum_hat = model.predict(exact=True)
+"""
+
+from rlbr.offline.data import LoggedData, load, logged_data
+from rlbr.offline.fit import Fitted, Prediction, exact_sum, fit, offline_methods
+
+__all__ = ["Fitted", "LoggedData", "Prediction", "exact_sum", "fit", "load", "logged_data",
+           "offline_methods"]

@@ -1,0 +1,136 @@
+"""`rlbr redistribute DATA --method NAME --out OUT`: fit a method on logged bags, write r̂.
+
+OUT is an .npz (`reward_hat` per step, `reward_std` where the method has one, `bag_sum_hat` per
+bag in the order the bags were given, and `bag_start`, `bag_end`, `bag_reward` of the bags fitted
+on) or `minari:NEW_NAME`, a new local Minari dataset: DATA's episodes with their rewards replaced
+by r̂. Data, OUT and the method are all checked before fitting, so bad input writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rlbr.errors import RlbrError
+from rlbr.fileio import write_atomic
+from rlbr.methods.diagnostics import pearson
+from rlbr.offline.data import MINARI, LoggedData, load
+from rlbr.offline.fit import Prediction, fit, offline_methods
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rlbr redistribute",
+        description="Fit a reward-redistribution method on logged steps with bag rewards, "
+                    "without an environment, and write its per-step reward r̂.")
+    p.add_argument("data", metavar="DATA",
+                   help="an .npz with per-step obs, actions, next_obs, terminated, truncated and "
+                        "either rewards (cut into bags by --bags) or explicit bags bag_start, "
+                        "bag_end (inclusive step indices), bag_reward; or minari:NAME, a locally "
+                        "stored Minari dataset (its rewards cut by --bags)")
+    p.add_argument("--bags", metavar="SPEC", help="bag protocol cutting the step rewards "
+                   "(as rlbr train --bags); leave out for explicit bags")
+    p.add_argument("--method", required=True, metavar="NAME",
+                   help=f"one of {', '.join(offline_methods())}")
+    p.add_argument("--out", required=True, metavar="OUT",
+                   help="an .npz (reward_hat, reward_std where the method has one, bag_sum_hat)"
+                        " or minari:NEW_NAME (a new local dataset with the rewards replaced)")
+    p.add_argument("--steps", type=int, default=1000, help="gradient steps (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="model, sampling and bag-cutting seed")
+    p.add_argument("--exact-sum", action="store_true",
+                   help="project r̂ so that each bag's r̂ sums exactly to its reward: the "
+                        "least-squares (minimum-norm) correction onto all bag constraints, a "
+                        "per-bag shift when bags do not overlap")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a method setting as in rlbr train, e.g. rbt.lr=1e-3 (repeatable)")
+    return p
+
+
+def check_out(out: str) -> None:
+    """Refuse an OUT that could not be written, before anything is fitted."""
+    if out.startswith(MINARI):
+        from minari.dataset.minari_dataset import parse_dataset_id
+        from minari.storage.local import list_local_datasets
+
+        name = out[len(MINARI):]
+        try:
+            parse_dataset_id(name)
+        except Exception as e:  # minari raises its own error types for a malformed id
+            raise RlbrError(f"--out: {name!r} is not a Minari dataset id ({e})") from None
+        if name in list_local_datasets():
+            raise RlbrError(f"--out: a local Minari dataset {name!r} already exists")
+        return
+    path = Path(out)
+    if path.suffix != ".npz":
+        raise RlbrError(f"--out {out!r}: expected a path ending in .npz or minari:NEW_NAME")
+    if not path.parent.is_dir():
+        raise RlbrError(f"--out {out!r}: no directory {path.parent}")
+
+
+def write_npz(out: Path, data: LoggedData, prediction: Prediction) -> None:
+    arrays = {"reward_hat": prediction.reward_hat,
+              "bag_sum_hat": data.in_input_order(prediction.bag_sum_hat),
+              "bag_start": data.in_input_order(data.bag_start),
+              "bag_end": data.in_input_order(data.bag_end),
+              "bag_reward": data.in_input_order(data.bag_reward)}
+    if prediction.reward_std is not None:
+        arrays["reward_std"] = prediction.reward_std
+    stream = io.BytesIO()
+    np.savez(stream, **arrays)
+    write_atomic(out, stream.getvalue())
+
+
+def write_minari(name: str, data: LoggedData, reward: np.ndarray, method: str) -> None:
+    """A new local Minari dataset: `data`'s episodes with rewards `reward`."""
+    import gymnasium as gym
+    from minari import create_dataset_from_buffers
+    from minari.data_collector import EpisodeBuffer
+
+    episodes = []
+    for k, steps in enumerate(data.episodes()):
+        episodes.append(EpisodeBuffer(
+            id=k, observations=np.concatenate([data.obs[steps], data.next_obs[steps[-1:]]]),
+            actions=data.actions[steps], rewards=reward[steps].astype(np.float64),
+            terminations=data.terminated[steps], truncations=data.truncated[steps], infos={}))
+    box = lambda d: gym.spaces.Box(-np.inf, np.inf, (d,), np.float32)
+    create_dataset_from_buffers(
+        name, episodes, observation_space=box(data.obs.shape[1]),
+        action_space=box(data.actions.shape[1]), algorithm_name=f"rlbr redistribute {method}",
+        description=f"{data.source} with its rewards redistributed from bags by {method}")
+
+
+def cmd_redistribute(args: list[str]) -> int:
+    from rlbr.experiments.sweep import with_assignment
+    from rlbr.train.config import TrainConfig
+
+    opts = parser().parse_args(args)
+    if opts.method not in offline_methods():
+        raise RlbrError(f"--method {opts.method!r}: rlbr redistribute fits "
+                        f"{', '.join(offline_methods())}")
+    config = TrainConfig()
+    for item in opts.set:
+        config = with_assignment(config, item)
+    check_out(opts.out)
+    data = load(opts.data, opts.bags, opts.seed)
+    start = time.perf_counter()
+    model = fit(opts.method, data, steps=opts.steps, seed=opts.seed, config=config)
+    prediction = model.predict(exact=opts.exact_sum)
+    seconds = time.perf_counter() - start
+    episodes = len(data.episodes())
+    print(f"rlbr: fitted {opts.method} on {data.num_steps} steps ({episodes} episodes), "
+          f"{len(data.bag_start)} bags, {opts.steps} gradient steps in {seconds:.1f} s")
+    if data.rewards is not None:
+        print(f"rlbr: Pearson r of r̂ with the true step rewards: "
+              f"{pearson(prediction.reward_hat, data.rewards):.4f}")
+    error = np.abs(prediction.bag_sum_hat - data.bag_reward).mean()
+    print(f"rlbr: mean |bag sum of r̂ - bag reward|: {error:.4g}")
+    if opts.out.startswith(MINARI):
+        write_minari(opts.out[len(MINARI):], data, prediction.reward_hat, opts.method)
+    else:
+        write_npz(Path(opts.out), data, prediction)
+    print(f"rlbr: wrote {opts.out}")
+    return 0

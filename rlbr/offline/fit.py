@@ -1,0 +1,124 @@
+"""Fitting a redistribution method on logged bags, and the exact-sum projection.
+
+`fit` puts the logged steps and their bags into the project's replay buffer, lets the method
+label them as the training loop would (`Method.receive`), and runs the method's own reward-model
+training for the given gradient steps (`Method.fit_bags`): the same code a training run uses,
+with no agent and no environment. The fitted model predicts r̂ on these or other logged steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+
+from rlbr.errors import RlbrError
+from rlbr.methods import METHODS, Method
+from rlbr.offline.data import LoggedData
+
+
+def offline_methods() -> list[str]:
+    """Names of the methods rlbr.offline can fit (Method.redistributes)."""
+    return [name for name, cls in METHODS.items() if cls.redistributes]
+
+
+class Prediction(NamedTuple):
+    """r̂ per step, its std per step (None where the method has none), and Σ_B r̂ per bag (in
+    the data's stored bag order; LoggedData.in_input_order gives the input order)."""
+
+    reward_hat: np.ndarray
+    reward_std: np.ndarray | None
+    bag_sum_hat: np.ndarray
+
+
+def bag_sums(values: np.ndarray, data: LoggedData) -> np.ndarray:
+    """Σ over each bag's steps of a per-step array."""
+    cumsum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
+    return cumsum[data.bag_end + 1] - cumsum[data.bag_start]
+
+
+def exact_sum(reward_hat: np.ndarray, data: LoggedData) -> np.ndarray:
+    """r̂ changed as little as possible (least squares, the minimum-norm correction) so that
+    every bag's r̂ sums to its reward: r̂ + Aᵀ(AAᵀ)⁻¹(R − Ar̂), A the bag-by-step 0/1 matrix.
+    Without overlaps this shifts each bag's steps by (R(B) − Σ_B r̂)/|B|; with overlaps it is
+    the orthogonal projection onto all the bag constraints at once, a step in two bags moving
+    for both; steps in no bag keep r̂. AAᵀ is invertible, as no two bags share a start."""
+    lengths = data.bag_end - data.bag_start + 1
+    rows = np.repeat(np.arange(len(lengths)), lengths)
+    cols = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    cols += np.repeat(data.bag_start, lengths)
+    a = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)),
+                                shape=(len(lengths), data.num_steps))
+    residual = data.bag_reward.astype(np.float64) - a @ reward_hat.astype(np.float64)
+    multipliers = scipy.sparse.linalg.spsolve((a @ a.T).tocsc(), residual)
+    return (reward_hat + a.T @ np.atleast_1d(multipliers)).astype(np.float32)
+
+
+@dataclasses.dataclass
+class Fitted:
+    """A method fitted on logged bags: `train` continues the fit, `predict` gives r̂."""
+
+    method: Method
+    data: LoggedData
+    rng: np.random.Generator
+    steps: int = 0
+    metrics: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self.buffer = self.data.to_buffer()
+        self.method.attach(self.buffer)
+        self.method.receive(self.buffer, self.buffer.bags(), 0, self.buffer.settled)
+
+    def train(self, steps: int) -> dict[str, float]:
+        """`steps` more gradient steps of the method's reward model; returns its metrics."""
+        if steps > 0:
+            self.metrics = self.method.fit_bags(self.buffer, self.rng, steps)
+            self.steps += steps
+        return self.metrics
+
+    def predict(self, data: LoggedData | None = None, exact: bool = False) -> Prediction:
+        """r̂ (and its std where the method has one) on `data`'s steps (default: the training
+        data); with `exact`, projected so that each bag's r̂ sums to its reward (exact_sum). On
+        other data, the bags matter where the method reads them: windows that keep bags whole
+        (rbt), the label of a method that learns no r̂ (uniform, ircr)."""
+        data = self.data if data is None else data
+        buffer = self.buffer if data is self.data else data.to_buffer()
+        n = data.num_steps
+        reward = self.method.predict(buffer, 0, n)
+        if reward is None:
+            if buffer is not self.buffer:
+                self.method.label(buffer, buffer.bags(), 0, n)
+            reward = buffer.reward[:n].copy()
+        reward = np.asarray(reward, np.float32)
+        std = self.method.predict_std(buffer, 0, n)
+        if exact:
+            reward = exact_sum(reward, data)
+        return Prediction(reward, None if std is None else np.asarray(std, np.float32),
+                          bag_sums(reward, data))
+
+
+def fit(method: str, data: LoggedData, *, steps: int = 1000, seed: int = 0,
+        config=None) -> Fitted:
+    """Fit the redistribution method named `method` on `data`'s bags for `steps` gradient steps
+    (none for methods that learn nothing). `config` is a TrainConfig whose section for the
+    method is used (default: TrainConfig's defaults); its `method`, `seed` and `bags` are set
+    here (`bags` to `traj` when the bags are explicit, so that rbt's window grows to the longest
+    bag as with whole-episode bags)."""
+    from rlbr.train.config import TrainConfig
+
+    if method not in METHODS:
+        raise RlbrError(f"unknown method {method!r} (choose from {', '.join(offline_methods())})")
+    if not METHODS[method].redistributes:
+        raise RlbrError(f"method {method!r} needs an agent or an environment; rlbr.offline fits "
+                        f"{', '.join(offline_methods())}")
+    if steps < 0:
+        raise RlbrError(f"steps must be >= 0, got {steps}")
+    config = TrainConfig() if config is None else config
+    config = dataclasses.replace(config, method=method, seed=seed, bags=data.bag_spec or "traj")
+    model = Fitted(METHODS[method](config, data.obs.shape[1], data.actions.shape[1]), data,
+                   np.random.default_rng(seed))
+    model.train(steps)
+    return model
