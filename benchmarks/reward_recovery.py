@@ -4,7 +4,8 @@ step reward on held-out episodes, at several bag lengths?
 Data: the replay buffer of a run's checkpoint (e.g. an `oracle` Hopper-v5 run: random steps,
 then partly trained behaviour). Its complete episodes are split into training and held-out ones
 (every `--holdout`-th episode is held out) and re-cut into bags of each protocol from the hidden
-step rewards, exactly as the bagged-reward wrapper cuts them. Models train on the training
+step rewards, exactly as the bagged-reward wrapper cuts them. Models are fitted through the
+public offline API (rlbr.offline.fit, as `rlbr redistribute` fits them) on the training
 episodes' bags only; Pearson r and the mean |Σ_B r̂ − R(B)| are measured on the held-out ones.
 
 Models: `uniform` (R(B)/|B| on each step), `linear` (least squares of bag sums on the features
@@ -18,8 +19,6 @@ ablations, each with its default configuration (TrainConfig defaults) and the gr
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import functools
 import json
 import platform
 import subprocess
@@ -29,90 +28,69 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rlbr.bags import BagCutter, parse_bags
+import rlbr.offline as offline
 from rlbr.buffer import ReplayBuffer
-from rlbr.methods import METHODS
-from rlbr.methods import rrd as rrd_lib
-from rlbr.methods.diagnostics import complete_episodes, recovery
-from rlbr.methods.rbt import uniform_share
-from rlbr.train import checkpoint
 from rlbr.experiments.sweep import with_assignment
+from rlbr.methods.diagnostics import complete_episodes, recovery
+from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig
 
 RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
 
 
-def bagged_copy(source: ReplayBuffer, episodes: list[np.ndarray], bags: str) -> ReplayBuffer:
-    """The episodes in a fresh buffer, cut into bags of `bags` from their step rewards."""
-    spec = parse_bags(bags)
-    out = ReplayBuffer(sum(len(e) for e in episodes), source.obs_dim, source.act_dim)
-    for k, steps in enumerate(episodes):
-        rows = source.rows(steps)
-        first = out.add_batch(source.obs[rows], source.action[rows], source.next_obs[rows],
-                              source.step_reward[rows], source.terminated[rows],
-                              source.truncated[rows], np.full(len(steps), k),
-                              np.arange(len(steps)))[0]
-        cutter = BagCutter(spec, 0, k)
-        for t, r in enumerate(source.step_reward[rows]):
-            for bag in cutter.step(float(r), t == len(steps) - 1):
-                out.add_bag(first + bag.start, first + bag.end, bag.reward)
-        out.mark_settled(first + len(steps))
-    return out
+def logged(source: ReplayBuffer, episodes: list[np.ndarray], bags: str) -> offline.LoggedData:
+    """The episodes as logged data, cut into bags of `bags` from their step rewards (episode k
+    of the list cut as the wrapper cuts the k-th episode of seed 0)."""
+    rows = source.rows(np.concatenate(episodes))
+    return offline.logged_data(source.obs[rows], source.action[rows], source.next_obs[rows],
+                               source.terminated[rows], source.truncated[rows],
+                               source.step_reward[rows], bags=bags, seed=0)
 
 
-def features(buffer: ReplayBuffer, idx: np.ndarray, terminated: bool = False) -> np.ndarray:
+def features(data: offline.LoggedData, terminated: bool = False) -> np.ndarray:
     """The anchor's features; with `terminated`, also Gymnasium's terminated flag, which is
     where Hopper withholds its healthy bonus (the `linear-terminated` ceiling)."""
-    rows = buffer.rows(idx)
-    a = buffer.action[rows]
-    parts = [buffer.obs[rows], a, a * a, buffer.next_obs[rows] - buffer.obs[rows],
-             np.ones((len(idx), 1), np.float32)]
+    a = data.actions
+    parts = [data.obs, a, a * a, data.next_obs - data.obs, np.ones((data.num_steps, 1), np.float32)]
     if terminated:
-        parts.append(buffer.terminated[rows, None].astype(np.float32))
+        parts.append(data.terminated[:, None].astype(np.float32))
     return np.concatenate(parts, axis=1).astype(np.float64)
 
 
-def linear_anchor(train: ReplayBuffer, terminated: bool = False) -> np.ndarray:
+def linear_anchor(train: offline.LoggedData, terminated: bool = False) -> np.ndarray:
     """Weights w with Σ_B φ·w ≈ R(B) in least squares (a tiny ridge keeps it well posed)."""
-    phi = features(train, np.arange(train.oldest, train.settled), terminated)
-    table = train.bags()
+    phi = features(train, terminated)
     cs = np.concatenate([np.zeros((1, phi.shape[1])), np.cumsum(phi, axis=0)])
-    bag_phi = cs[table.end - train.oldest + 1] - cs[table.start - train.oldest]
+    bag_phi = cs[train.bag_end + 1] - cs[train.bag_start]
     gram = bag_phi.T @ bag_phi + 1e-6 * np.eye(phi.shape[1])
-    return np.linalg.solve(gram, bag_phi.T @ table.reward.astype(np.float64))
+    return np.linalg.solve(gram, bag_phi.T @ train.bag_reward.astype(np.float64))
 
 
-def train_model(name: str, config: TrainConfig, train: ReplayBuffer, steps: int, seed: int,
-                every: int | None = None):
-    """Fit the named method's reward model on `train` for `steps` gradient steps (the steps its
-    training rounds take), yielding (steps done, method) after every `every` of them (None:
-    once, at the end)."""
-    method = METHODS[name](dataclasses.replace(config, method=name, seed=seed), train.obs_dim,
-                           train.act_dim)
-    rng = np.random.default_rng(seed)
-    fit = (functools.partial(method.fit, train) if name in RBT_VARIANTS else
-           functools.partial(method.fit, train, rrd_lib.settled_bags(train)))
+def train_model(name: str, config: TrainConfig, train: offline.LoggedData, steps: int,
+                seed: int, every: int | None = None):
+    """Fit the named method on `train` for `steps` gradient steps (rlbr.offline.fit), yielding
+    (steps done, fitted model) after every `every` of them (None: once, at the end)."""
+    model = offline.fit(name, train, steps=0, seed=seed, config=config)
     chunk = every or steps
     for done in range(0, steps, chunk):
         n = min(chunk, steps - done)
-        fit(rng, n)
-        yield done + n, method
+        model.train(n)
+        yield done + n, model
 
 
-def timed_score(predicted: np.ndarray, test: ReplayBuffer, start: float) -> dict[str, float]:
+def timed_score(predicted: np.ndarray, test: offline.LoggedData, start: float) -> dict[str, float]:
     """score() and the seconds since `start`."""
     return {**score(np.asarray(predicted, np.float64), test),
             "seconds": round(time.perf_counter() - start, 1)}
 
 
-def score(predicted: np.ndarray, test: ReplayBuffer) -> dict[str, float]:
+def score(predicted: np.ndarray, test: offline.LoggedData) -> dict[str, float]:
     """recovery()'s scores, and Pearson r and the mean miss r̂ − r split by the terminated flag
     (Hopper's terminal step lacks the healthy bonus: a threshold on s', which the anchor's linear
     features cannot express)."""
-    rows = test.rows(np.arange(test.oldest, test.settled))
-    truth, end = test.step_reward[rows], test.terminated[rows].astype(bool)
+    truth, end = test.rewards, test.terminated
     miss = predicted - truth
-    return {**recovery(predicted, truth, test.bags(), test.oldest),
+    return {**recovery(predicted, truth, test.bags(), 0),
             "pearson_nonterminal": float(np.corrcoef(predicted[~end], truth[~end])[0, 1]),
             "miss_terminal": float(miss[end].mean()) if end.any() else float("nan"),
             "miss_nonterminal": float(miss[~end].mean())}
@@ -164,26 +142,26 @@ def main() -> None:
     for item in args.rbt:
         config = with_assignment(config, f"rbt.{item}")
     for bags in args.bags:
-        train, test = bagged_copy(source, kept, bags), bagged_copy(source, held, bags)
-        test_idx = np.arange(test.oldest, test.settled)
+        train, test = logged(source, kept, bags), logged(source, held, bags)
         for name in args.models:
             start = time.perf_counter()
             if name == "uniform":
-                scores = timed_score(uniform_share(test, test_idx), test, start)
+                scores = timed_score(offline.fit(name, train, steps=0).predict(test).reward_hat,
+                                     test, start)
             elif name in ("linear", "linear-terminated"):
                 flag = name == "linear-terminated"
-                scores = timed_score(features(test, test_idx, flag) @ linear_anchor(train, flag),
-                                     test, start)
+                scores = timed_score(features(test, flag) @ linear_anchor(train, flag), test,
+                                     start)
             else:
                 steps = args.rrd_steps if name == "rrd" else args.rbt_steps
                 curve = []
-                for done, model in train_model(name, dataclasses.replace(config, bags=bags),
-                                               train, steps, args.seed, args.score_every):
-                    point = {"steps": done, **timed_score(
-                        model.predict(test, test.oldest, test.settled), test, start)}
+                for done, model in train_model(name, config, train, steps, args.seed,
+                                               args.score_every):
+                    point = {"steps": done, **timed_score(model.predict(test).reward_hat, test,
+                                                          start)}
                     if args.score_train:
-                        point["train"] = score(np.asarray(model.predict(
-                            train, train.oldest, train.settled), np.float64), train)
+                        point["train"] = score(np.asarray(model.predict().reward_hat,
+                                                          np.float64), train)
                     curve.append(point)
                     scores = {**curve[-1], "curve": curve[:-1]} if len(curve) > 1 else curve[-1]
                     if done < steps:

@@ -389,6 +389,20 @@ class ReplayBuffer:
                        segment=packed(segment), bag_lo=bag_lo, bag_hi=bag_hi,
                        bag_reward=bag_reward, bag_mask=bag_mask)
 
+    def window_fill(self, length: int) -> float:
+        """The mean fraction of real steps in the windows of `length` steps that sample_windows
+        lays from the settled live bags (1 when there are none): a window is cut at its episode's
+        end, so with episodes much shorter than `length` most of a row is padding, which
+        pack_windows fills instead."""
+        hi_id = int(self._first_bag(self._bag_end, self._settled))
+        if hi_id == self._oldest_bag:
+            return 1.0
+        start = self._bag_start[np.arange(self._oldest_bag, hi_id) % self.bag_capacity]
+        episode = self.episode[start % self.capacity]
+        stop = self._oldest + _ring_search(self.episode, self._oldest, self.size, episode, "right")
+        real = np.minimum(np.minimum(stop, self._settled) - start, length)
+        return float(real.mean() / length)
+
     def _draw_windows(self, rng: np.random.Generator, count: int, length: int):
         """Ids of `count` uniformly drawn settled live bags, with the start and real length of
         the window sample_windows lays from each."""

@@ -146,11 +146,18 @@ class RBTConfig:
     """Length of a cosine decay to `end_lr` counted from step 0 (then constant); None keeps the
     peak after warm-up, as the model must keep up with new data."""
     end_lr: float = 1e-5
-    pack: bool = False
+    pack: bool | None = None
     """Lay training windows end to end, several to a row of W steps (ours;
     rlbr.buffer.pack_windows), so that short windows do not leave most of a row as padding: with
     whole-episode bags of episodes much shorter than the longest, a few packed rows hold the bags
-    of many (benchmarks/results/rbt-ablations/)."""
+    of many (benchmarks/results/rbt-ablations/). True: `batch_size` packed rows a step. None
+    (default): chosen at each fit, packing only when it pays, when windows alone would be less
+    than `PACK_BELOW` real steps (buffer.window_fill; episodes much shorter than W, as in logged
+    data of 20-1000-step episodes with fixed:1000 bags); then a step takes the fewest rows (a
+    power of two) that hold about the real steps of `batch_size` windows alone, so it sees as
+    many bags at a fraction of the cost (benchmarks/results/offline). Windows of fixed bags in
+    episodes longer than W, or of whole episodes of one length, are nearly all real and stay
+    unpacked."""
     batch_size: int = 16
     """Windows per gradient step, or rows of packed windows with `pack` ([P][C]: 64). A step's cost
     is linear in it; 16 keeps the whole loop on a CPU within 1.5x of `uniform`'s
@@ -185,7 +192,7 @@ PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
     self_bias=0.0, time_embedding=True, step_inputs=False, least_squares_readout=False,
-    relabel_batch=64,
+    relabel_batch=64, pack=False,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to
@@ -193,7 +200,10 @@ warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, the
 trajectory" and "10,000 total gradient steps" agree when an iteration is one gradient step and a
 trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
 1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C], 64
-windows per forward pass (a size for a GPU)."""
+windows per forward pass (a size for a GPU); windows are never packed."""
+
+PACK_BELOW = 0.5
+"""RBTConfig.pack = None packs when the mean real fraction of lone windows is below this."""
 
 BATCH_FIELDS = ("obs", "action", "next_obs", "terminated", "timestep", "mask", "segment",
                 "bag_lo", "bag_hi", "bag_reward", "bag_mask")
@@ -574,11 +584,13 @@ class RBT(Uniform):
                                                 obs_scale=jnp.asarray(np.maximum(obs.std(0), 1e-2)))
         if c.least_squares_readout and first == 0:
             self._solve_readout(buffer)  # the readout is frozen under gradient steps
+        rows = self._pack_rows(buffer)
+        draw = buffer.sample_windows if rows is None else buffer.pack_windows
+        rows = c.batch_size if rows is None else rows
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
-            draw = buffer.pack_windows if c.pack else buffer.sample_windows
-            windows = draw(rng, n * c.batch_size, self.window)
-            self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
+            windows = draw(rng, n * rows, self.window)
+            self.learner, metrics = update(self.learner, as_batch(windows, (n, rows)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
         stale = int(self.learner.step) - self.solved_step >= c.readout_interval
@@ -586,6 +598,19 @@ class RBT(Uniform):
         if c.least_squares_readout and (stale or grown):
             self._solve_readout(buffer)
         return {k: v / steps for k, v in sums.items()}
+
+    def _pack_rows(self, buffer: ReplayBuffer) -> int | None:
+        """Packed rows per gradient step, or None to draw windows alone (RBTConfig.pack)."""
+        c = self.rbt
+        if c.pack is not None:
+            return c.batch_size if c.pack else None
+        fill = buffer.window_fill(self.window)
+        if fill >= PACK_BELOW:
+            return None
+        # 1.25: next-fit leaves part of each row empty (pack_windows)
+        rows = 1 << max(int(np.ceil(np.log2(max(c.batch_size * fill * 1.25, 1.0)))), 0)
+        rows = -(-rows // c.micro_batches) * c.micro_batches
+        return min(rows, c.batch_size)
 
     def fit_bags(self, buffer, rng, steps):
         return self.fit(buffer, rng, steps)
