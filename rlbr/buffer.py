@@ -101,6 +101,56 @@ def _ring_search(column: np.ndarray, first: int, count: int, value, side: str = 
     return np.where(offset < len(head), offset, len(head) + np.searchsorted(tail, value, side))
 
 
+def next_fit(n: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and offset of each of the windows of n[i] real steps laid next-fit, in order, into
+    rows of `length` steps (each n[i] <= length)."""
+    row, offset = np.empty(len(n), np.int64), np.empty(len(n), np.int64)
+    r = fill = 0
+    for k, size in enumerate(np.asarray(n).tolist()):
+        if fill + size > length:
+            r, fill = r + 1, 0
+        row[k], offset[k] = r, fill
+        fill += size
+    return row, offset
+
+
+def lay_windows(alone: Windows, row: np.ndarray, offset: np.ndarray, batch: int) -> Windows:
+    """Windows alone (B, W) laid end to end into `batch` rows of W: window k at row[k], from
+    position offset[k] (as next_fit places them), each keeping its own steps and target bags
+    and told apart by `segment`, its first position in the row."""
+    length = alone.mask.shape[1]
+    real_row, real_pos = np.nonzero(alone.mask)
+    target_row, target_pos = row[real_row], offset[real_row] + real_pos
+    # Padding repeats each row's last real position, as in _windows.
+    used = np.zeros(batch, np.int64)  # real steps per row
+    np.maximum.at(used, target_row, target_pos + 1)
+    source = np.minimum(np.arange(length), used[:, None] - 1)
+
+    def packed(x):
+        out = np.zeros((batch, length, *x.shape[2:]), x.dtype)
+        out[target_row, target_pos] = x[real_row, real_pos]
+        return np.take_along_axis(out, source.reshape(*source.shape, *[1] * (x.ndim - 2)),
+                                  axis=1)
+
+    segment = np.broadcast_to(offset[:, None], alone.mask.shape).astype(np.int32)
+    bag_piece, bag_slot = np.nonzero(alone.bag_mask)  # row-major: pieces in placement order
+    bag_row = row[bag_piece]
+    first = np.searchsorted(bag_row, np.arange(batch))
+    slot = np.arange(len(bag_row)) - first[bag_row]
+    bag_lo, bag_hi = (np.zeros((batch, length), np.int32) for _ in range(2))
+    bag_reward, bag_mask = np.zeros((batch, length), np.float32), np.zeros((batch, length), bool)
+    bag_lo[bag_row, slot] = alone.bag_lo[bag_piece, bag_slot] + offset[bag_piece]
+    bag_hi[bag_row, slot] = alone.bag_hi[bag_piece, bag_slot] + offset[bag_piece]
+    bag_reward[bag_row, slot] = alone.bag_reward[bag_piece, bag_slot]
+    bag_mask[bag_row, slot] = True
+    return Windows(index=packed(alone.index), mask=np.arange(length) < used[:, None],
+                   obs=packed(alone.obs), action=packed(alone.action),
+                   next_obs=packed(alone.next_obs), terminated=packed(alone.terminated),
+                   timestep=packed(alone.timestep),
+                   segment=packed(segment), bag_lo=bag_lo, bag_hi=bag_hi,
+                   bag_reward=bag_reward, bag_mask=bag_mask)
+
+
 class ReplayBuffer:
     """Ring buffer of transitions plus a ring table of bags over them (see the module docstring).
 
@@ -356,38 +406,8 @@ class ReplayBuffer:
                 chosen.append((ids[k], start[k], size))
                 fill += size
         ids, start, n = (np.array(c) for c in zip(*chosen))
-        row, offset = np.array(rows), np.array(offsets)
         alone = self._windows(start, n, length, ids, length)
-        real_row, real_pos = np.nonzero(alone.mask)
-        target_row, target_pos = row[real_row], offset[real_row] + real_pos
-        # Padding repeats each row's last real position, as in _windows.
-        used = np.zeros(batch, np.int64)  # real steps per row
-        np.maximum.at(used, target_row, target_pos + 1)
-        source = np.minimum(np.arange(length), used[:, None] - 1)
-
-        def packed(x):
-            out = np.zeros((batch, length, *x.shape[2:]), x.dtype)
-            out[target_row, target_pos] = x[real_row, real_pos]
-            return np.take_along_axis(out, source.reshape(*source.shape, *[1] * (x.ndim - 2)),
-                                      axis=1)
-
-        segment = np.broadcast_to(offset[:, None], alone.mask.shape).astype(np.int32)
-        bag_piece, bag_slot = np.nonzero(alone.bag_mask)  # row-major: pieces in placement order
-        bag_row = row[bag_piece]
-        first = np.searchsorted(bag_row, np.arange(batch))
-        slot = np.arange(len(bag_row)) - first[bag_row]
-        bag_lo, bag_hi = (np.zeros((batch, length), np.int32) for _ in range(2))
-        bag_reward, bag_mask = np.zeros((batch, length), np.float32), np.zeros((batch, length), bool)
-        bag_lo[bag_row, slot] = alone.bag_lo[bag_piece, bag_slot] + offset[bag_piece]
-        bag_hi[bag_row, slot] = alone.bag_hi[bag_piece, bag_slot] + offset[bag_piece]
-        bag_reward[bag_row, slot] = alone.bag_reward[bag_piece, bag_slot]
-        bag_mask[bag_row, slot] = True
-        return Windows(index=packed(alone.index), mask=np.arange(length) < used[:, None],
-                       obs=packed(alone.obs), action=packed(alone.action),
-                       next_obs=packed(alone.next_obs), terminated=packed(alone.terminated),
-                       timestep=packed(alone.timestep),
-                       segment=packed(segment), bag_lo=bag_lo, bag_hi=bag_hi,
-                       bag_reward=bag_reward, bag_mask=bag_mask)
+        return lay_windows(alone, np.array(rows), np.array(offsets), batch)
 
     def window_fill(self, length: int) -> float:
         """The mean fraction of real steps in the windows of `length` steps that sample_windows

@@ -199,6 +199,19 @@ def test_rbt_packs_by_itself_when_episodes_are_short_against_the_window():
     assert long.method._pack_rows(long.buffer) is None
 
 
+def test_packed_tiles_predict_what_windows_alone_predict():
+    from rlbr.methods.rbt import tiles
+
+    short = offline.logged_data(**arrays(lengths=(3, 5, 4, 6) * 5), bags="traj")
+    model = offline.fit("rbt", short, steps=2, seed=0, config=CONFIG)
+    method, buffer = model.method, model.buffer
+    packed, alone = (tiles(buffer, 0, short.num_steps, method.window, p)[0] for p in (None, False))
+    assert len(packed.index) < len(alone.index)
+    by_default = model.predict().reward_hat
+    method.rbt = dataclasses.replace(method.rbt, pack=False)
+    np.testing.assert_allclose(by_default, model.predict().reward_hat, atol=1e-5)
+
+
 def malformed(a: dict) -> dict[str, tuple[dict, str]]:
     """Broken variants of the arrays `a`, with the words each error must contain."""
     n = len(a["obs"])

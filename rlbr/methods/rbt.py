@@ -46,7 +46,7 @@ from flax import serialization, struct
 
 from rlbr.agents import sac
 from rlbr.bags import parse_bags
-from rlbr.buffer import ReplayBuffer, Windows
+from rlbr.buffer import ReplayBuffer, Windows, lay_windows, next_fit
 from rlbr.errors import RlbrError
 from rlbr.methods.diagnostics import pearson, recovery
 from rlbr.methods.simple import Uniform
@@ -157,7 +157,8 @@ class RBTConfig:
     power of two) that hold about the real steps of `batch_size` windows alone, so it sees as
     many bags at a fraction of the cost (benchmarks/results/offline). Windows of fixed bags in
     episodes longer than W, or of whole episodes of one length, are nearly all real and stay
-    unpacked."""
+    unpacked. The windows that relabel, predict and solve the readout are packed by the same
+    rule (`tiles`): each window's r̂ is the same, on fewer padded steps."""
     batch_size: int = 16
     """Windows per gradient step, or rows of packed windows with `pack` ([P][C]: 64). A step's cost
     is linear in it; 16 keeps the whole loop on a CPU within 1.5x of `uniform`'s
@@ -456,11 +457,30 @@ def solve_readout(learner: RBTLearner, windows: Windows,
     return learner.replace(params=params)
 
 
-def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
-            batch: int = RBTConfig.relabel_batch) -> int:
-    """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
-    pass per tiled window; returns the number of steps written."""
+def tiles(buffer: ReplayBuffer, lo: int, hi: int, length: int,
+          pack: bool | None = None) -> tuple[Windows, np.ndarray]:
+    """buffer.tile_windows(lo, hi, length): the windows and the mask of their positions in
+    [lo, hi); with `pack`, laid end to end into as few rows as hold them (next_fit), so that one
+    forward pass gives each window the outputs it has alone on fewer padded steps. None packs
+    when the windows alone are less than PACK_BELOW real (short episodes against W)."""
     windows, output = buffer.tile_windows(lo, hi, length)
+    if pack is None:
+        pack = len(windows.index) > 1 and windows.mask.mean() < PACK_BELOW
+    if not pack or len(windows.index) == 0:
+        return windows, output
+    row, offset = next_fit(windows.mask.sum(1), length)
+    packed = lay_windows(windows, row, offset, int(row[-1]) + 1)
+    packed_output = np.zeros(packed.mask.shape, bool)
+    window, position = np.nonzero(output)
+    packed_output[row[window], offset[window] + position] = True
+    return packed, packed_output
+
+
+def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
+            batch: int = RBTConfig.relabel_batch, pack: bool | None = False) -> int:
+    """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
+    pass per tiled window (`pack`: see `tiles`); returns the number of steps written."""
+    windows, output = tiles(buffer, lo, hi, length, pack)
     reward = predict_windows(learner, windows, batch)
     buffer.write_rewards(windows.index[output], reward[output])
     return int(output.sum())
@@ -540,7 +560,7 @@ class RBT(Uniform):
         return self.metrics
 
     def predict(self, buffer, lo, hi):
-        windows, output = buffer.tile_windows(lo, hi, self.window)
+        windows, output = tiles(buffer, lo, hi, self.window, self.rbt.pack)
         reward = predict_windows(self.learner, windows, self.rbt.relabel_batch)
         out = np.zeros(hi - lo, np.float32)
         out[windows.index[output] - lo] = reward[output]
@@ -619,13 +639,13 @@ class RBT(Uniform):
         c = self.rbt
         lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
         lo = max(lo, buffer.oldest)
-        windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
+        windows, _ = tiles(buffer, lo, buffer.settled, self.window, c.pack)
         self.learner = solve_readout(self.learner, windows, c.relabel_batch)
         self.solved_step, self.solved_at = int(self.learner.step), buffer.settled
         self.solved_steps = buffer.settled - lo
 
     def _relabel(self, buffer: ReplayBuffer, lo: int, hi: int) -> None:
-        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
+        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch, self.rbt.pack)
 
     def _refresh(self, buffer: ReplayBuffer) -> None:
         """Relabel the next `refresh_steps` live settled steps (all of them when None); a sweep
