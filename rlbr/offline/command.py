@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import io
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -97,10 +98,13 @@ def write_minari(name: str, data: LoggedData, reward: np.ndarray, method: str) -
             actions=data.actions[steps], rewards=reward[steps].astype(np.float64),
             terminations=data.terminated[steps], truncations=data.truncated[steps], infos={}))
     box = lambda d: gym.spaces.Box(-np.inf, np.inf, (d,), np.float32)
-    create_dataset_from_buffers(
-        name, episodes, observation_space=box(data.obs.shape[1]),
-        action_space=box(data.actions.shape[1]), algorithm_name=f"rlbr redistribute {method}",
-        description=f"{data.source} with its rewards redistributed from bags by {method}")
+    with warnings.catch_warnings():  # minari asks for an env spec and metadata rlbr has not
+        warnings.simplefilter("ignore", UserWarning)
+        create_dataset_from_buffers(
+            name, episodes, observation_space=box(data.obs.shape[1]),
+            action_space=box(data.actions.shape[1]),
+            algorithm_name=f"rlbr redistribute {method}",
+            description=f"{data.source} with its rewards redistributed from bags by {method}")
 
 
 def cmd_redistribute(args: list[str]) -> int:
