@@ -269,3 +269,12 @@ def test_refused_methods_and_outputs(tmp_path, capsys, minari_log):
     assert not (tmp_path / "o.npz").exists()
     with pytest.raises(RlbrError, match="leave out --bags"):
         offline.logged_data(**with_explicit_bags(arrays()), bags="fixed:10")
+
+
+def test_a_log_that_stops_mid_episode_ends_its_last_episode_there():
+    a = arrays()
+    a["terminated"][-1] = a["truncated"][-1] = False
+    data = offline.logged_data(**a, bags="fixed:10")
+    assert [len(e) for e in data.episodes()] == list(LENGTHS)
+    assert data.bag_end[-1] == sum(LENGTHS) - 1
+    assert (data.episode[data.bag_start] == data.episode[data.bag_end]).all()

@@ -61,9 +61,8 @@ class LoggedData:
 
     def episodes(self) -> list[np.ndarray]:
         """The step indices of each episode, in order."""
-        ends = np.flatnonzero(self.terminated | self.truncated)
-        ends[-1] = self.num_steps - 1  # the last step always ends an episode
-        return np.split(np.arange(self.num_steps), ends[:-1] + 1)
+        ends = np.flatnonzero((self.terminated | self.truncated)[:-1])
+        return np.split(np.arange(self.num_steps), ends + 1)  # the last step always ends one
 
     def bags(self) -> BagTable:
         """The bags (stored order) as the buffer's BagTable."""
