@@ -5,6 +5,7 @@ malformed data is refused with one line before anything is written."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -123,7 +124,8 @@ def minari_log(tmp_path, monkeypatch):
                                      truncations=a["truncated"][s], infos={}))
         first += n
     box = lambda d: gym.spaces.Box(-np.inf, np.inf, (d,), np.float32)
-    with pytest.warns(UserWarning, match="env_spec"):
+    with warnings.catch_warnings():  # minari asks for an env spec and metadata
+        warnings.simplefilter("ignore", UserWarning)
         create_dataset_from_buffers("rlbr-test/log-v0", buffers, observation_space=box(4),
                                     action_space=box(2))
     return a
