@@ -18,7 +18,6 @@ from rlbr.cli import main
 from rlbr.methods import METHODS, make_method
 from rlbr.methods import diaster as dia
 from rlbr.methods import lrr, rrd
-from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig
 from resume_check import assert_resumes_exactly
 
@@ -345,10 +344,9 @@ def test_lrr_learns_the_uniform_reward_of_constant_bags_and_reports_a_std():
     method = make_method(config, 3, 1)
     buffer = constant_buffer()
     method.fit(buffer, rrd.settled_bags(buffer), np.random.default_rng(0), 400)
-    mean, std = method.predict_with_std(buffer, 0, buffer.total)
+    mean, std = method.predict(buffer, 0, buffer.total), method.predict_std(buffer, 0, buffer.total)
     np.testing.assert_allclose(mean, 0.5, atol=0.02)
     assert std.shape == mean.shape and np.all(std > 0)
-    np.testing.assert_array_equal(method.predict(buffer, 0, buffer.total), mean)
 
 
 # --------------------------------------------------------------------- end to end

@@ -56,6 +56,10 @@ class Method:
     bag_rewards: ClassVar[tuple[str, ...]] = ("sum", "mean", "discounted", "max", "min")
     """The --bag-reward aggregates the method reads (BagReward.kind); others are refused at start.
     Methods that assume no decomposition take them all (their objective is the sum of labels)."""
+    redistributes: ClassVar[bool] = False
+    """Whether the method turns bags into a per-step reward from logged steps alone, with no
+    agent and no environment: what rlbr.offline (`rlbr redistribute`) fits. Such a method's r̂
+    is `predict` where it learns one, else the label it writes."""
 
     def __init__(self, config, obs_dim: int, act_dim: int):
         self.config = config
@@ -96,11 +100,16 @@ class Method:
         case-study plot; None for methods that learn no per-step reward."""
         return None
 
-    def predict_with_std(self, buffer: ReplayBuffer, lo: int,
-                         hi: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(r̂, its std) of the live settled absolute steps [lo, hi); the std is None for methods
-        whose reward model has no spread (all but lrr)."""
-        return self.predict(buffer, lo, hi), None
+    def fit_bags(self, buffer: ReplayBuffer, rng: np.random.Generator,
+                 steps: int) -> dict[str, float]:
+        """Offline (rlbr.offline): `steps` gradient steps of the reward model on the buffer's
+        settled bags, nothing else; returns mean metrics. Methods that only label have none."""
+        return {}
+
+    def predict_std(self, buffer: ReplayBuffer, lo: int, hi: int) -> np.ndarray | None:
+        """The standard deviation of r̂ on the live settled absolute steps [lo, hi), for methods
+        whose model has one (it becomes `reward_std` of rlbr redistribute); None otherwise."""
+        return None
 
     def reward_affine(self) -> tuple[float, float]:
         """(scale, shift) applied to the per-step label when SAC samples it. With --reward-norm

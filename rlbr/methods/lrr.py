@@ -8,7 +8,7 @@ The μ-gradient of step j is −δ/(ω_j σ_j²): every step moves to close the 
 steps most; with σ fixed at 1 it is the gradient of ½ δ², so fixed-σ LRR is least-squares return
 decomposition on whole bags. For fixed μ each σ_i² is driven to δ²/ω_i², so σ(s, a) learns how
 well the bags containing (s, a) are fitted: a confidence score, exported as `reward_std`
-(`predict_with_std`), never sampled for SAC. SAC trains on μ, computed on the fly for each batch
+(`predict_std`), never sampled for SAC. SAC trains on μ, computed on the fly for each batch
 it samples (as for rrd).
 
 Choices, the paper's body being unreadable ([I] ours, methods-new.md §3.4-§3.6):
@@ -217,6 +217,6 @@ class LRR(OnTheFlyReward):
                 totals[name] += float(metrics[name]) * n
         return {name: total / steps for name, total in totals.items()}
 
-    def predict_with_std(self, buffer, lo, hi):
-        """(μ, σ) of the live settled absolute steps [lo, hi): σ is `reward_std`."""
-        return mean_std(self.learner, buffer, np.arange(lo, hi))
+    def predict_std(self, buffer, lo, hi):
+        """σ of the live settled absolute steps [lo, hi): `reward_std` of rlbr redistribute."""
+        return mean_std(self.learner, buffer, np.arange(lo, hi))[1]

@@ -46,7 +46,7 @@ from flax import serialization, struct
 
 from rlbr.agents import sac
 from rlbr.bags import parse_bags
-from rlbr.buffer import ReplayBuffer, Windows
+from rlbr.buffer import ReplayBuffer, Windows, lay_windows, next_fit
 from rlbr.errors import RlbrError
 from rlbr.methods.diagnostics import pearson, recovery
 from rlbr.methods.simple import Uniform
@@ -146,11 +146,20 @@ class RBTConfig:
     """Length of a cosine decay to `end_lr` counted from step 0 (then constant); None keeps the
     peak after warm-up, as the model must keep up with new data."""
     end_lr: float = 1e-5
-    pack: bool = False
+    pack: bool | None = False
     """Lay training windows end to end, several to a row of W steps (ours;
     rlbr.buffer.pack_windows), so that short windows do not leave most of a row as padding: with
     whole-episode bags of episodes much shorter than the longest, a few packed rows hold the bags
-    of many (benchmarks/results/rbt-ablations/)."""
+    of many (benchmarks/results/rbt-ablations/). False (the default of training runs, whose
+    measured results use it): windows alone. True: `batch_size` packed rows a step. None (the
+    default of rlbr.offline): chosen at each fit, packing only when it pays, when windows alone
+    would be less than `PACK_BELOW` real steps (buffer.window_fill; episodes much shorter than W, as in logged
+    data of 20-1000-step episodes with fixed:1000 bags); then a step takes the fewest rows (a
+    power of two) that hold about the real steps of `batch_size` windows alone, so it sees as
+    many bags at a fraction of the cost (benchmarks/results/offline). Windows of fixed bags in
+    episodes longer than W, or of whole episodes of one length, are nearly all real and stay
+    unpacked. The windows that relabel, predict and solve the readout are packed by the same
+    rule (`tiles`): each window's r̂ is the same, on fewer padded steps."""
     batch_size: int = 16
     """Windows per gradient step, or rows of packed windows with `pack` ([P][C]: 64). A step's cost
     is linear in it; 16 keeps the whole loop on a CPU within 1.5x of `uniform`'s
@@ -185,7 +194,7 @@ PAPER = RBTConfig(
     layers=3, width=256, heads=4, dropout=0.1, lr=1e-4, warmup_steps=100, batch_size=64,
     min_window=500, pretrain_steps=100, train_every=1000, train_steps=10, refresh_steps=None,
     self_bias=0.0, time_embedding=True, step_inputs=False, least_squares_readout=False,
-    relabel_batch=64,
+    relabel_batch=64, pack=False,
 )
 """[P]: 3 x 256, 4 heads ([C] has 1), dropout 0.1, batch 64, lr 1e-4 (constant after the 100-step
 warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, then cosine to
@@ -193,7 +202,10 @@ warm-up: the paper names no decay; [C] warms up 1e-4 -> 1e-3 over 800 steps, the
 trajectory" and "10,000 total gradient steps" agree when an iteration is one gradient step and a
 trajectory is 1000 env steps: 100 + 10 x 990 = 10,000 over a 1e6-step run ([C] takes 400 + 40 per
 1000 steps, about 40,000). Every live step is relabelled every 1000 env steps, as in [C], 64
-windows per forward pass (a size for a GPU)."""
+windows per forward pass (a size for a GPU); windows are never packed."""
+
+PACK_BELOW = 0.5
+"""RBTConfig.pack = None packs when the mean real fraction of lone windows is below this."""
 
 BATCH_FIELDS = ("obs", "action", "next_obs", "terminated", "timestep", "mask", "segment",
                 "bag_lo", "bag_hi", "bag_reward", "bag_mask")
@@ -475,11 +487,30 @@ def solve_readout(learner: RBTLearner, windows: Windows,
     return learner.replace(params=params)
 
 
-def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
-            batch: int = RBTConfig.relabel_batch) -> int:
-    """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
-    pass per tiled window; returns the number of steps written."""
+def tiles(buffer: ReplayBuffer, lo: int, hi: int, length: int,
+          pack: bool | None = None) -> tuple[Windows, np.ndarray]:
+    """buffer.tile_windows(lo, hi, length): the windows and the mask of their positions in
+    [lo, hi); with `pack`, laid end to end into as few rows as hold them (next_fit), so that one
+    forward pass gives each window the outputs it has alone on fewer padded steps. None packs
+    when the windows alone are less than PACK_BELOW real (short episodes against W)."""
     windows, output = buffer.tile_windows(lo, hi, length)
+    if pack is None:
+        pack = len(windows.index) > 1 and windows.mask.mean() < PACK_BELOW
+    if not pack or len(windows.index) == 0:
+        return windows, output
+    row, offset = next_fit(windows.mask.sum(1), length)
+    packed = lay_windows(windows, row, offset, int(row[-1]) + 1)
+    packed_output = np.zeros(packed.mask.shape, bool)
+    window, position = np.nonzero(output)
+    packed_output[row[window], offset[window] + position] = True
+    return packed, packed_output
+
+
+def relabel(learner: RBTLearner, buffer: ReplayBuffer, lo: int, hi: int, length: int,
+            batch: int = RBTConfig.relabel_batch, pack: bool | None = False) -> int:
+    """Write r̂ on every live settled step in absolute [lo, hi), each once, from one forward
+    pass per tiled window (`pack`: see `tiles`); returns the number of steps written."""
+    windows, output = tiles(buffer, lo, hi, length, pack)
     reward = predict_windows(learner, windows, batch)
     buffer.write_rewards(windows.index[output], reward[output])
     return int(output.sum())
@@ -565,7 +596,7 @@ class RBT(Uniform):
         return self.metrics
 
     def predict(self, buffer, lo, hi):
-        windows, output = buffer.tile_windows(lo, hi, self.window)
+        windows, output = tiles(buffer, lo, hi, self.window, self.rbt.pack)
         reward = predict_windows(self.learner, windows, self.rbt.relabel_batch)
         out = np.zeros(hi - lo, np.float32)
         out[windows.index[output] - lo] = reward[output]
@@ -609,11 +640,13 @@ class RBT(Uniform):
                                                 obs_scale=jnp.asarray(np.maximum(obs.std(0), 1e-2)))
         if c.least_squares_readout and first == 0:
             self._solve_readout(buffer)  # the readout is frozen under gradient steps
+        rows = self._pack_rows(buffer)
+        draw = buffer.sample_windows if rows is None else buffer.pack_windows
+        rows = c.batch_size if rows is None else rows
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
-            draw = buffer.pack_windows if c.pack else buffer.sample_windows
-            windows = self._as_sums(draw(rng, n * c.batch_size, self.window))
-            self.learner, metrics = update(self.learner, as_batch(windows, (n, c.batch_size)))
+            windows = self._as_sums(draw(rng, n * rows, self.window))
+            self.learner, metrics = update(self.learner, as_batch(windows, (n, rows)))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
         stale = int(self.learner.step) - self.solved_step >= c.readout_interval
@@ -631,18 +664,34 @@ class RBT(Uniform):
         return dataclasses.replace(windows, bag_reward=(windows.bag_reward * length).astype(
             np.float32))
 
+    def _pack_rows(self, buffer: ReplayBuffer) -> int | None:
+        """Packed rows per gradient step, or None to draw windows alone (RBTConfig.pack)."""
+        c = self.rbt
+        if c.pack is not None:
+            return c.batch_size if c.pack else None
+        fill = buffer.window_fill(self.window)
+        if fill >= PACK_BELOW:
+            return None
+        # 1.25: next-fit leaves part of each row empty (pack_windows)
+        rows = 1 << max(int(np.ceil(np.log2(max(c.batch_size * fill * 1.25, 1.0)))), 0)
+        rows = -(-rows // c.micro_batches) * c.micro_batches
+        return min(rows, c.batch_size)
+
+    def fit_bags(self, buffer, rng, steps):
+        return self.fit(buffer, rng, steps)
+
     def _solve_readout(self, buffer: ReplayBuffer) -> None:
         c = self.rbt
         lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
         lo = max(lo, buffer.oldest)
-        windows, _ = buffer.tile_windows(lo, buffer.settled, self.window)
+        windows, _ = tiles(buffer, lo, buffer.settled, self.window, c.pack)
         windows = self._as_sums(windows)
         self.learner = solve_readout(self.learner, windows, c.relabel_batch)
         self.solved_step, self.solved_at = int(self.learner.step), buffer.settled
         self.solved_steps = buffer.settled - lo
 
     def _relabel(self, buffer: ReplayBuffer, lo: int, hi: int) -> None:
-        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch)
+        relabel(self.learner, buffer, lo, hi, self.window, self.rbt.relabel_batch, self.rbt.pack)
 
     def _refresh(self, buffer: ReplayBuffer) -> None:
         """Relabel the next `refresh_steps` live settled steps (all of them when None); a sweep

@@ -341,9 +341,11 @@ class OnTheFlyReward(Method):
     rrd, rrd-unbiased, lrr and diaster. A subclass sets `self.learner` (a pytree with `params`
     and a `net` called as net.apply(params, obs, action, next_obs)) and implements `fit`; its
     config section `settings` has `recovery_every`, `recovery_steps` and, for methods that train
-    in every burst, `updates_per_agent_update`. Reads `config.update_every`, `config.updates_per_step` (the SAC updates
-    per burst, which set the reward steps per burst) and `config.seed`."""
+    in every burst, `updates_per_agent_update`. Reads `config.update_every`,
+    `config.updates_per_step` (the SAC updates per burst, which set the reward steps per burst)
+    and `config.seed`."""
 
+    redistributes = True
     metric_names = sac.METRIC_NAMES + RECOVERY_METRICS
 
     def __init__(self, config, obs_dim: int, act_dim: int, settings):
@@ -377,6 +379,9 @@ class OnTheFlyReward(Method):
         """`steps` gradient steps on bags of `table` (None: the method's own count); returns
         the mean losses. Also used offline."""
         raise NotImplementedError
+
+    def fit_bags(self, buffer, rng, steps):
+        return self.fit(buffer, settled_bags(buffer), rng, steps)
 
     def recovery(self, buffer: ReplayBuffer, table: BagTable) -> dict[str, float]:
         """The diagnostics on the latest `recovery_steps` settled steps: recent steps that the
