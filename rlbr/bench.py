@@ -19,6 +19,7 @@ import numpy as np
 
 from rlbr.agents.sac import SACConfig
 from rlbr.train.config import TrainConfig
+from rlbr.train.rundir import device
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +51,7 @@ def train_config(bc: BenchConfig, method: str) -> TrainConfig:
 
     config = TrainConfig(env=bc.env, bags=bc.bags, method=method, steps=10**9,
                          start_steps=bc.warmup, no_progress=True, eval_every=10**9,
-                         log_every=10**9, checkpoint_every=10**9)
+                         log_every=10**9, checkpoint_every=10**9, checkpoint_minutes=1e9)
     for item in bc.overrides:
         config = with_assignment(config, item)
     return config
@@ -138,7 +139,7 @@ def time_loop(bc: BenchConfig) -> dict[str, float]:
         loop_block()
         t_ckpt = _best(trainer.save_checkpoint, 1)
     result = {"sac_updates_s": t_updates, "loop_s": min(t_loop), "loop_mean_s": np.mean(t_loop),
-              "checkpoint_s": t_ckpt, "checkpoint_every": TrainConfig().checkpoint_every}
+              "checkpoint_s": t_ckpt, "checkpoint_every": TrainConfig().checkpoint_steps}
     if compare:
         result |= {"baseline_loop_s": min(t_baseline), "baseline_loop_mean_s": np.mean(t_baseline),
                    "loop_over_baseline": min(t_loop) / min(t_baseline),
@@ -162,7 +163,7 @@ def run_bench(bc: BenchConfig) -> dict[str, float]:
     ms = {k: 1e3 * v * per_k for k, v in result.items() if k.endswith("_s") and k != "checkpoint_s"}
     settings = "".join(f" {item}" for item in bc.overrides)
     print(f"rlbr bench: {bc.env} bags={bc.bags} method={bc.method}{settings} "
-          f"device={jax.devices()[0]} "
+          f"device={device()} "
           f"(best of {bc.repeats} interleaved blocks of {bc.steps} steps)")
     if "env" in bc.what:
         result["wrapped_over_raw_speed"] = result["raw_env_s"] / result["wrapped_env_s"]

@@ -555,10 +555,12 @@ class ReplayBuffer:
         return save
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, save: int | None = None) -> ReplayBuffer:
+    def load(cls, directory: str | os.PathLike, save: int | None = None,
+             capacity: int | None = None) -> ReplayBuffer:
         """Restore a buffer saved by `save`, bit for bit: the latest save, or the one numbered
-        `save` (the latest or the one before it). Verifies the manifest and every file it lists,
-        and raises RlbrError on anything missing, corrupt or inconsistent."""
+        `save` (the latest or the one before it), in a buffer of `capacity` where that is larger
+        than the saved one (a run extended to more steps). Verifies the manifest and every file
+        it lists, and raises RlbrError on anything missing, corrupt or inconsistent."""
         directory = Path(directory)
         if save is None:
             m = _previous_manifest(directory, strict=True)
@@ -569,7 +571,9 @@ class ReplayBuffer:
                 raise RlbrError(f"replay buffer in {directory} has no intact save {save}")
         try:
             data = {name: _read_npz(directory, name, entry) for name, entry in m["files"].items()}
-            buffer = cls(m["capacity"], m["obs_dim"], m["act_dim"], m["bag_capacity"])
+            grown = max(m["capacity"], capacity or 0)  # as many bags as steps, if so saved
+            bags = grown if m["bag_capacity"] == m["capacity"] else m["bag_capacity"]
+            buffer = cls(grown, m["obs_dim"], m["act_dim"], bags)
             total, oldest, settled = m["total"], m["oldest"], m["settled"]
             bags_total, oldest_bag = m["bags_total"], m["oldest_bag"]
             if not (0 <= oldest <= settled <= total and total - oldest <= buffer.capacity

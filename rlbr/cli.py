@@ -6,6 +6,7 @@ checkpoint with 128 + the signal number, as a shell would report it.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 
@@ -30,18 +31,83 @@ def _profile_of(args: list[str]) -> str:
     return "default"
 
 
-def cmd_train(args: list[str]) -> int:
+TRAIN_DESCRIPTION = "Train SAC on rewards redistributed from bags."
+SECTION_HELP = """
+method sections: {sections}
+  each method's own settings, as --SECTION.FIELD (e.g. --sac.batch-size 128, --rbt.width 128);
+  rlbr train --help SECTION lists one section's flags, rlbr train --help-all every flag.
+"""
+
+
+def train_config(args: list[str]):
+    """The TrainConfig of `rlbr train ARGS`. With --resume on a run that has a spec.json, flags
+    not given take the run's saved values, so that only the flags given are checked against it."""
     import tyro
 
-    from rlbr.train.config import TrainConfig, apply_profile
-    from rlbr.train.loop import train
-
-    defaults = apply_profile(TrainConfig(), _profile_of(args))
-    config = tyro.cli(TrainConfig, args=args, default=defaults, prog="rlbr train",
-                      description="Train SAC on rewards redistributed from bags.")
-    summary = train(config)
+    from rlbr.train.config import TrainConfig, apply_profile, from_saved
     from rlbr.train.rundir import run_path
 
+    def parse(defaults: TrainConfig) -> TrainConfig:
+        return tyro.cli(TrainConfig, args=args, default=defaults, prog="rlbr train",
+                        description=TRAIN_DESCRIPTION, config=(tyro.conf.FlagCreatePairsOff,))
+
+    config = parse(apply_profile(TrainConfig(), _profile_of(args)))
+    spec = run_path(config.out, config.env, config.bags, config.method, config.seed) / "spec.json"
+    if config.resume and spec.exists():
+        import json
+
+        saved = from_saved(json.loads(spec.read_text())["config"])
+        switches = {name: False for name in ("resume", "no_progress", "wandb")}  # flags turn on
+        config = parse(dataclasses.replace(saved, out=config.out, **switches))
+    return config
+
+
+def train_help(args: list[str]) -> str:
+    """`rlbr train --help`: the common flags and the method sections by name; `--help SECTION`:
+    one section's flags; `--help-all`: tyro's help of every flag."""
+    import contextlib
+    import io
+    import re
+
+    import tyro
+
+    from rlbr.errors import RlbrError
+    from rlbr.train.config import TrainConfig
+
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):
+        tyro.cli(TrainConfig, args=["--help"], prog="rlbr train", description=TRAIN_DESCRIPTION,
+                 config=(tyro.conf.FlagCreatePairsOff,))
+    full = text.getvalue()
+    if "--help-all" in args:
+        return full
+    # tyro prints one group per config section, headed "╭─ NAME options ─..." on a terminal
+    # and " NAME options" elsewhere; the common flags' group comes first, without a name
+    top, sections, name = [], {}, None
+    for line in full.splitlines(keepends=True):
+        header = re.match(r"(?:╭─ | )(\w+) options[ ─]", line)
+        if header:
+            name = header.group(1)
+        (sections.setdefault(name, []) if name else top).append(line)
+    sections = {name: "".join(lines) for name, lines in sections.items()}
+    at = next(i for i, arg in enumerate(args) if arg in ("-h", "--help")) + 1
+    asked = args[at] if at < len(args) and not args[at].startswith("-") else None
+    if asked is None:
+        return "".join(top) + SECTION_HELP.format(sections=", ".join(sections))
+    if asked not in sections:
+        raise RlbrError(f"no section {asked!r} of rlbr train (sections: {', '.join(sections)})")
+    return sections[asked]
+
+
+def cmd_train(args: list[str]) -> int:
+    from rlbr.train.loop import train
+    from rlbr.train.rundir import run_path
+
+    if {"-h", "--help", "--help-all"} & set(args):
+        print(train_help(args), end="")
+        return 0
+    config = train_config(args)
+    summary = train(config)
     where = run_path(config.out, config.env, config.bags, config.method, config.seed)
     print(f"rlbr: {summary['status']} at step {summary['env_step']}: final eval return "
           f"{summary['final_return']:.2f}; results in {where}")
@@ -60,12 +126,18 @@ def cmd_report(args: list[str]) -> int:
     return report(args)
 
 
+BENCH_DESCRIPTION = ("Time one method's training loop and its parts (raw and bagged env steps, "
+                     "SAC update bursts, a checkpoint) per 1000 steps, beside a baseline method, "
+                     "on the device JAX finds.")
+
+
 def cmd_bench(args: list[str]) -> int:
     import tyro
 
     from rlbr.bench import BenchConfig, run_bench
 
-    run_bench(tyro.cli(BenchConfig, args=args, prog="rlbr bench"))
+    run_bench(tyro.cli(BenchConfig, args=args, prog="rlbr bench", description=BENCH_DESCRIPTION,
+                       config=(tyro.conf.FlagCreatePairsOff,)))
     return 0
 
 
@@ -77,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     from rlbr.train.loop import Interrupted
 
     argv = sys.argv[1:] if argv is None else argv
+    if os.getcwd() not in sys.path:  # MODULE:NAME of --env and --method, as with `python -m`;
+        sys.path.append(os.getcwd())  # last, so that no folder here shadows an installed package
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE, end="")
         return 0 if argv else 2

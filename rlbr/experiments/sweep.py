@@ -52,16 +52,16 @@ import tyro
 import yaml
 
 from rlbr.errors import RlbrError
-from rlbr.train.config import (PROFILES, TrainConfig, apply_profile, coerce, from_dict,
-                               saved_fields)
-from rlbr.train.rundir import run_path, write_json
+from rlbr.train.config import (NOT_RESULTS, PROFILES, TrainConfig, apply_profile, coerce,
+                               flat, from_dict, saved_fields)
+from rlbr.train.rundir import RESTARTED, run_path, start_over, write_json
 
 REQUIRED = ("envs", "bags", "methods", "seeds", "steps")
 OPTIONAL = ("name", "profile", "overrides", "vary", "slurm")
 GRID_FIELDS = {"env": "envs", "bags": "bags", "method": "methods", "seed": "seeds",
                "steps": "steps", "profile": "profile"}
 OWN_FIELDS = ("out", "resume", "no_progress")
-"""Set by `rlbr sweep` itself; not part of a run's identity."""
+"""Set by `rlbr sweep` itself."""
 SCALED = ("steps", "start_steps", "checkpoint_every", "log_every", "eval_every")
 MAX_SCALED_EVALS = 20
 INTERRUPTED = {128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM}
@@ -99,19 +99,10 @@ def with_assignment(obj, item: str):
 
 
 def identity(config: TrainConfig) -> dict:
-    """What makes a run this run: its resolved config without rlbr sweep's own fields, as JSON."""
+    """What makes a run this run: its resolved config without the fields that change only where
+    and how it is shown and saved (config.NOT_RESULTS, e.g. its checkpoint cadence), as JSON."""
     data = json.loads(json.dumps(dataclasses.asdict(config)))
-    return {k: v for k, v in data.items() if k not in OWN_FIELDS}
-
-
-def _flat(data: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = value
-    return out
+    return {k: v for k, v in data.items() if k not in NOT_RESULTS}
 
 
 # --------------------------------------------------------------------------------- runs and the grid
@@ -250,7 +241,7 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
     Environments are built once each to check them."""
     from rlbr.bags import parse_bags
     from rlbr.envs import make_env
-    from rlbr.methods import METHODS
+    from rlbr.methods import get_method
     from rlbr.train.loop import check_reward_norm, validate
 
     doc = _Doc(Path(spec))
@@ -276,9 +267,10 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
             raise doc.error(node, "bags", str(e)) from None
     methods = doc.items(top["methods"][1], "methods", str)
     for method, node in methods:
-        if method not in METHODS:
-            raise doc.error(node, "methods", f"unknown method {method!r} (choose from "
-                            f"{', '.join(METHODS)})")
+        try:
+            get_method(method)
+        except RlbrError as e:
+            raise doc.error(node, "methods", str(e)) from None
     seeds = doc.items(top["seeds"][1], "seeds", int)
     for seed, node in seeds:
         if seed < 0:
@@ -409,8 +401,8 @@ def run_status(run: Run) -> str:
 def _differences(run: Run, saved: dict) -> list[str]:
     """Fields where a saved config differs from the run's (fields it does not record are new
     since it was written, and do not count, unless config.saved_fields knows their old value)."""
-    ours = _flat(identity(run.config))
-    theirs = _flat({k: v for k, v in saved_fields(saved).items() if k not in OWN_FIELDS})
+    ours = flat(identity(run.config))
+    theirs = flat({k: v for k, v in saved_fields(saved).items() if k not in NOT_RESULTS})
     return [f"{k}: {ours[k]!r} here, {theirs[k]!r} there"
             for k in ours if k in theirs and ours[k] != theirs[k]]
 
@@ -419,12 +411,7 @@ def _prepare(run: Run) -> None:
     """Make a run directory ready to (re)start: a run without a checkpoint starts over (its
     partial logs would otherwise be appended to), and a retried failure loses its failed summary."""
     if not (run.dir / "checkpoint" / "checkpoint.json").exists():
-        for name in ("spec.json", "eval.csv", "train.csv", "summary.json", "tb", "checkpoint"):
-            path = run.dir / name
-            if path.is_dir():
-                shutil.rmtree(path)
-            elif path.exists():
-                path.unlink()
+        start_over(run.dir, ("spec.json", *RESTARTED))
     elif (_read_json(run.dir / "summary.json") or {}).get("status") == "failed":
         (run.dir / "summary.json").unlink()
 

@@ -13,9 +13,14 @@
 | rnd       | rnd.py    | R(B) at the bag end + a normalised RND bonus         |
 | lirpg     | lirpg.py  | not SAC: PPO on a learned r_in(s, a) (meta-gradient from R(B) at the bag end) |
 | shaping   | shaping.py | R(B) at the bag end + z(s, a)·R(B)/|B|, z learnt by MGL (our BiPaRS variant) |
+
+A method of your own is a `Method` subclass with a `name`, added with `register`; a module that
+registers it at import is named on the command line as `--method MODULE:NAME` (examples/).
 """
 
 from __future__ import annotations
+
+import importlib
 
 from rlbr.errors import RlbrError
 from rlbr.methods.base import Method
@@ -33,10 +38,35 @@ METHODS: dict[str, type[Method]] = {m.name: m for m in (
     Shaping, LIRPG)}
 
 
+def register(cls: type[Method]) -> type[Method]:
+    """Add a method under its `name` (usable as a class decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, Method)) or not getattr(cls, "name", ""):
+        raise TypeError(f"{cls!r} is not a Method subclass with a name")
+    if METHODS.get(cls.name, cls) is not cls:
+        raise ValueError(f"a method named {cls.name!r} is registered already")
+    METHODS[cls.name] = cls
+    return cls
+
+
+def get_method(name: str) -> type[Method]:
+    """The method of a --method value: a registered name, or MODULE:NAME, which imports MODULE
+    (that registers NAME) first."""
+    module, sep, short = name.rpartition(":")
+    if sep:
+        try:
+            importlib.import_module(module)
+        except ImportError as e:
+            raise RlbrError(f"--method {name}: cannot import {module!r} ({e})") from None
+    key = short if sep else name
+    if key not in METHODS:
+        where = f" (module {module!r} registers no method {short!r})" if sep else ""
+        raise RlbrError(f"unknown method {name!r}{where}; choose from {', '.join(METHODS)} "
+                        "or MODULE:NAME")
+    return METHODS[key]
+
+
 def make_method(config, obs_dim: int, act_dim: int) -> Method:
-    if config.method not in METHODS:
-        raise RlbrError(f"unknown method {config.method!r} (choose from {', '.join(METHODS)})")
-    return METHODS[config.method](config, obs_dim, act_dim)
+    return get_method(config.method)(config, obs_dim, act_dim)
 
 
-__all__ = ["METHODS", "Method", "make_method"]
+__all__ = ["METHODS", "Method", "get_method", "make_method", "register"]

@@ -84,9 +84,10 @@ def _read_meta(d: Path) -> dict:
     return meta
 
 
-def load(run_dir: Path) -> tuple[dict, dict, ReplayBuffer]:
+def load(run_dir: Path, capacity: int | None = None) -> tuple[dict, dict, ReplayBuffer]:
     """The verified checkpoint of a run directory: its metadata, state (agent and method state
-    dicts) and replay buffer; for `restore` and for offline use (benchmarks, diagnostics)."""
+    dicts) and replay buffer (grown to `capacity` if that is larger, as an extended run's is);
+    for `restore` and for offline use (benchmarks, diagnostics)."""
     d = Path(run_dir) / "checkpoint"
     meta = _read_meta(d)
     try:
@@ -95,14 +96,14 @@ def load(run_dir: Path) -> tuple[dict, dict, ReplayBuffer]:
         raise RlbrError(f"checkpoint {d} is missing its state file ({e})") from None
     if zlib.crc32(blob) != meta["state_crc32"]:
         raise RlbrError(f"checkpoint {d}: {meta['state_file']} fails its checksum; refusing it")
-    buffer = ReplayBuffer.load(d / "buffer", meta["buffer_save"])
+    buffer = ReplayBuffer.load(d / "buffer", meta["buffer_save"], capacity)
     return meta, serialization.msgpack_restore(blob), buffer
 
 
 def restore(trainer) -> None:
     """Load a verified checkpoint into `trainer`; on any fault nothing of the trainer changes."""
     d = _dir(trainer)
-    meta, state, buffer = load(trainer.dir)
+    meta, state, buffer = load(trainer.dir, trainer.buffer.capacity)
     try:
         agent = restore_pytree(trainer.agent, state["agent"])
     except (KeyError, ValueError, TypeError) as e:
@@ -125,5 +126,7 @@ def restore(trainer) -> None:
     trainer.wall_before = meta["wall_s"]
     trainer.key = jax.numpy.asarray(np.asarray(meta["key"], dtype=np.uint32))
     trainer.explore_rng.bit_generator.state = meta["explore_rng"]
+    # The logs' rows after the checkpoint are written again by the resumed run (and TensorBoard's
+    # events are rebuilt from these files when the session starts).
     trainer.eval_log.truncate(meta["eval_csv_size"])
     trainer.train_log.truncate(meta["train_csv_size"])

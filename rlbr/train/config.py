@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import types
 import typing
 
@@ -28,7 +29,7 @@ class TrainConfig:
     bags: str = "traj"
     """Bag protocol (dense, fixed:L, traj, range:LO-HI, arbitrary:LO-HI:GLO..GHI, short, long, narrow, broad)."""
     method: str = "uniform"
-    """Reward redistribution method (see `rlbr.methods.METHODS`)."""
+    """oracle, sac, uniform, ircr, rrd, rbt, rbt-nobidir, rbt-nostate, rbt-none, hc, rnd, shaping, lirpg, or MODULE:NAME."""
     reward_norm: typing.Literal["none", "bag-rate"] = "none"
     """none, or bag-rate: SAC sees each per-step label r as (r - m) / (M - m), with m and M the
     running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
@@ -39,11 +40,13 @@ class TrainConfig:
     profile: str = "default"
     """default (ours, tuned for a CPU) or paper (published hyper-parameters)."""
     out: str = "runs"
-    """Root of the run directories: <out>/<env>/<bags>/<method>/seed<k>/."""
+    """Root of the run directories: <out>/<env>/<bags>/<method>/seed<k>/, ':' written as '_'."""
     resume: bool = False
-    """Continue the run directory from its checkpoint (a missing one starts fresh)."""
+    """Continue the run from its checkpoint with its spec.json's flags (a larger --steps extends it)."""
     no_progress: bool = False
     """Plain log lines instead of a progress bar."""
+    wandb: bool = False
+    """Also log to Weights & Biases (pip install 'rlbr[wandb]'; WANDB_MODE=offline: no account)."""
 
     start_steps: int = 5_000
     """Uniformly random actions before the first update."""
@@ -54,8 +57,10 @@ class TrainConfig:
     eval_every: int = 5_000
     eval_episodes: int = 10
     log_every: int = 1_000
-    checkpoint_every: int = 20_000
-    """Environment steps between checkpoints (one is also written on SIGTERM/SIGINT and at the end)."""
+    checkpoint_every: int | None = None
+    """Steps between checkpoints (None: a tenth of --steps); also on SIGTERM/SIGINT and at the end."""
+    checkpoint_minutes: float = 10.0
+    """Wall-clock minutes between checkpoints, whichever cadence comes first."""
     buffer_size: int = 1_000_000
     sac: SACConfig = SACConfig()
     rrd: RRDConfig = RRDConfig()
@@ -68,6 +73,16 @@ class TrainConfig:
     lirpg: LIRPGConfig = LIRPGConfig()
     """PPO with a learned intrinsic reward; run it with --start-steps 0 (rlbr/methods/lirpg.py)."""
 
+
+    @property
+    def checkpoint_steps(self) -> int:
+        """The step cadence of checkpoints: checkpoint_every, or a tenth of the budget."""
+        return self.checkpoint_every or max(self.steps // 10, 1)
+
+
+NOT_RESULTS = ("out", "resume", "no_progress", "wandb", "checkpoint_every", "checkpoint_minutes")
+"""Fields that change where and how a run is shown and saved, never what it computes: they are
+no part of a run's identity, and a resumed run may change them."""
 
 PROFILES = {
     "default": {},
@@ -180,3 +195,90 @@ def from_saved(data: dict) -> TrainConfig:
     """A TrainConfig from a run's spec.json: fields added since it was written take their
     defaults, except as saved_fields says."""
     return from_dict(TrainConfig, saved_fields(data))
+
+
+POSITIVE = ("steps", "update_every", "eval_every", "eval_episodes", "log_every", "buffer_size",
+            "checkpoint_every", "checkpoint_minutes")
+UNIT_INTERVAL = ("gamma", "tau", "gae_lambda", "dropout")
+
+
+def flag(name: str) -> str:
+    """The command-line flag of a (dotted) config field."""
+    return "--" + name.replace("_", "-")
+
+
+def check_values(config: TrainConfig) -> None:
+    """Refuse values that would crash a run later or train nothing, one line naming the flag:
+    the budget and cadences, the seed, and in every section finite numbers, non-negative counts,
+    positive layer widths, batch sizes and learning rates, and discounts within [0, 1]."""
+    for name in POSITIVE:
+        value = getattr(config, name)
+        if value is not None and not value > 0:
+            raise RlbrError(f"{flag(name)} must be positive, got {value}")
+    if config.seed < 0:
+        raise RlbrError(f"--seed must be >= 0, got {config.seed}")
+    if not 0 <= config.start_steps <= config.steps:
+        raise RlbrError(f"--start-steps must be within [0, --steps = {config.steps}] (the run "
+                        f"acts at random for that many steps before it learns), got "
+                        f"{config.start_steps}")
+    if not config.updates_per_step >= 0:
+        raise RlbrError(f"--updates-per-step must not be negative, got {config.updates_per_step}")
+    for section in dataclasses.fields(config):
+        value = getattr(config, section.name)
+        if dataclasses.is_dataclass(value):
+            for field in dataclasses.fields(value):
+                _check_section_value(f"{section.name}.{field.name}", getattr(value, field.name))
+
+
+def _check_section_value(name: str, value) -> None:
+    field = name.rpartition(".")[2]
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return
+    if isinstance(value, tuple):
+        if any(isinstance(v, int) and v < 1 for v in value):
+            raise RlbrError(f"{flag(name)} takes positive sizes, got {' '.join(map(str, value))}")
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise RlbrError(f"{flag(name)} must be a finite number, got {value}")
+    if isinstance(value, int) and value < 0:
+        raise RlbrError(f"{flag(name)} must not be negative, got {value}")
+    if (field.endswith("lr") or field == "batch_size") and value <= 0:
+        raise RlbrError(f"{flag(name)} must be positive, got {value}")
+    if field in UNIT_INTERVAL and not 0 <= value <= 1:
+        raise RlbrError(f"{flag(name)} must be within [0, 1], got {value}")
+
+
+def flat(data: dict, prefix: str = "") -> dict:
+    """Nested config data as {dotted.name: value}."""
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out.update(flat(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:
+    """The config a run resumes with: its saved one (`saved`, spec.json's), with this session's
+    fields of NOT_RESULTS and its --steps where that is larger (the run is extended). Any other
+    field of `config` that differs from the saved run is refused, naming its flag."""
+    restored = from_saved(saved)
+    ours, theirs = flat(dataclasses.asdict(config)), flat(dataclasses.asdict(restored))
+    changed = [name for name, value in ours.items() if name not in NOT_RESULTS + ("steps",)
+               and value != theirs[name]]
+    if changed:
+        name = changed[0]
+        raise RlbrError(f"{flag(name)} {_shown(ours[name])} differs from the run's "
+                        f"{_shown(theirs[name])} (its spec.json); a resumed run keeps its "
+                        "config: drop the flag, or choose another --out for a new run"
+                        + (f" ({len(changed) - 1} more differ)" if len(changed) > 1 else ""))
+    if config.steps < restored.steps:
+        raise RlbrError(f"--steps {config.steps} is below the run's budget of {restored.steps} "
+                        "steps; a run is extended, never shortened")
+    return dataclasses.replace(restored, steps=config.steps,
+                               **{name: getattr(config, name) for name in NOT_RESULTS})
+
+
+def _shown(value) -> str:
+    return " ".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)

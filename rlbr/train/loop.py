@@ -10,10 +10,12 @@ from a reset seeded by (seed, episode index), so a resumed run lands where an un
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import io
 import json
 import math
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -25,11 +27,12 @@ from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.envs import make_env
 from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
-from rlbr.methods import make_method
+from rlbr.methods import get_method, make_method
 from rlbr.methods.diagnostics import episode_redistribution
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig, from_saved
-from rlbr.train.rundir import CsvLog, run_path, spec_record, write_json
+from rlbr.train.config import TrainConfig, check_values, resumed_config
+from rlbr.train.rundir import (RESTARTED, CsvLog, ScalarLog, device, git_sha, run_path,
+                               spec_record, start_over, write_json)
 
 EVAL_COLUMNS = ["env_step", "return_mean", "return_std", "returns"]
 
@@ -51,7 +54,7 @@ def check_reward_norm(reward_norm: str, method: str) -> None:
     """--reward-norm maps per-step labels for SAC; refuse it for methods without them."""
     from rlbr.methods import METHODS
 
-    if reward_norm != "none" and not METHODS[method].normalisable:
+    if reward_norm != "none" and not get_method(method).normalisable:
         takers = ", ".join(name for name, m in METHODS.items() if m.normalisable)
         raise RlbrError(f"--reward-norm {reward_norm} applies to methods that train SAC on "
                         f"per-step labels ({takers}), not {method}")
@@ -59,17 +62,11 @@ def check_reward_norm(reward_norm: str, method: str) -> None:
 
 def validate(config: TrainConfig) -> None:
     """Refuse bad input before anything is created on disk."""
-    from rlbr.methods import METHODS
-
-    if config.method not in METHODS:
-        raise RlbrError(f"unknown method {config.method!r} (choose from {', '.join(METHODS)})")
-    for name in ("steps", "update_every", "eval_every", "eval_episodes", "log_every",
-                 "checkpoint_every", "buffer_size"):
-        if getattr(config, name) <= 0:
-            raise RlbrError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
-    if config.start_steps < 0 or config.updates_per_step < 0:
-        raise RlbrError("--start-steps and --updates-per-step must not be negative")
+    get_method(config.method)
+    check_values(config)
     check_reward_norm(config.reward_norm, config.method)
+    if config.wandb and importlib.util.find_spec("wandb") is None:
+        raise RlbrError("--wandb needs the wandb package: pip install 'rlbr[wandb]'")
     make_env(config.env, bags=config.bags).close()  # unknown env ids, bad specs, discrete actions
 
 
@@ -102,6 +99,7 @@ class Trainer:
         self.last_eval = math.nan
         self.metrics: dict[str, float] = {}
         self.stop_signal: int | None = None
+        self.next_checkpoint_s = time.perf_counter() + 60 * c.checkpoint_minutes
 
         self.eval_log = CsvLog(directory / "eval.csv", EVAL_COLUMNS)
         self.train_log = CsvLog(directory / "train.csv",
@@ -109,16 +107,15 @@ class Trainer:
 
     # --- one session of the run ----------------------------------------------------------
     def run(self, resume: bool) -> dict:
-        from tensorboardX import SummaryWriter
-
         if resume and checkpoint.exists(self.dir):
             checkpoint.restore(self)
             self.method.attach(self.buffer)
             self._replay_current_episode()
         else:
             self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, 0, 0))
-        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=self.step)
+        self.scalars = ScalarLog(self.dir, self.config, {"eval": self.eval_log, "train": self.train_log})
         self.session_start, self.session_step0 = time.perf_counter(), self.step
+        self.next_checkpoint_s = self.session_start + 60 * self.config.checkpoint_minutes
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         progress = self._progress()
         try:
@@ -129,9 +126,11 @@ class Trainer:
                 if self.stop_signal is not None:
                     self.save_checkpoint()
                     raise Interrupted(self.stop_signal, self.step)
+            # The checkpoint comes first: the extra evaluation at an off-cadence end is no row of
+            # a longer run, so a run extended from this checkpoint cuts it off again.
+            self.save_checkpoint()
             if self.step % self.config.eval_every != 0:
                 self._evaluate(progress)
-            self.save_checkpoint()
         except RlbrError as e:
             # The failing step was never stored: the run up to it is consistent and kept.
             self.save_checkpoint()
@@ -142,7 +141,7 @@ class Trainer:
             for s, h in handlers.items():
                 signal.signal(s, h)
             progress.close()
-            self.tb.close()
+            self.scalars.close()
         summary = {"status": "finished", "env_step": self.step, "final_return": self.last_eval,
                    "wall_s": self.wall_s(), "method": self.config.method, "env": self.config.env,
                    "bags": self.config.bags, "seed": self.config.seed}
@@ -198,7 +197,8 @@ class Trainer:
             self._evaluate(progress)
         if step % c.log_every == 0:
             self._log_train()
-        if step % c.checkpoint_every == 0 and step < c.steps:
+        if step < c.steps and (step % c.checkpoint_steps == 0
+                               or time.perf_counter() >= self.next_checkpoint_s):
             self.save_checkpoint()
 
     def _label(self) -> None:
@@ -227,8 +227,7 @@ class Trainer:
         self.last_eval = float(np.mean(returns))
         row = {"env_step": self.step, "return_mean": self.last_eval,
                "return_std": float(np.std(returns)), "returns": " ".join(f"{r:.6g}" for r in returns)}
-        self.eval_log.append(row)
-        self.tb.add_scalar("eval/return", self.last_eval, self.step)
+        self.scalars.write("eval", self.eval_log.append(row))
         progress.set_postfix_str(f"eval {self.last_eval:.1f}")
         if self.config.no_progress:
             rate = (self.step - self.session_step0) / max(time.perf_counter() - self.session_start, 1e-9)
@@ -238,11 +237,8 @@ class Trainer:
 
     def _log_train(self) -> None:
         rate = (self.step - self.session_step0) / max(time.perf_counter() - self.session_start, 1e-9)
-        self.train_log.append({"env_step": self.step, "wall_s": self.wall_s(), "steps_per_s": rate,
-                               **self.metrics})
-        for name, value in self.metrics.items():
-            self.tb.add_scalar(f"train/{name}", value, self.step)
-        self.tb.add_scalar("train/steps_per_s", rate, self.step)
+        self.scalars.write("train", self.train_log.append(
+            {"env_step": self.step, "wall_s": self.wall_s(), "steps_per_s": rate, **self.metrics}))
 
     def _progress(self):
         from tqdm import tqdm
@@ -253,6 +249,7 @@ class Trainer:
     def save_checkpoint(self) -> None:
         """The checkpoint, then the case-study data of its model (a diagnostic, not state)."""
         checkpoint.save(self)
+        self.next_checkpoint_s = time.perf_counter() + 60 * self.config.checkpoint_minutes
         redistribution = episode_redistribution(self.method, self.buffer)
         if redistribution is not None:
             data = io.BytesIO()
@@ -277,29 +274,44 @@ def evaluate(method, agent, envs, seed: int) -> np.ndarray:
 
 
 def train(config: TrainConfig) -> dict:
-    """Run (or resume) one training run; returns its summary."""
+    """Run, resume or extend one training run; returns its summary.
+
+    A resumed run continues from its checkpoint with the config of its spec.json: a field that
+    differs (beyond those of config.NOT_RESULTS) is refused, and a larger --steps extends the run,
+    which then ends where a run given that budget from the start ends. Without a checkpoint it
+    starts over: its logs are cleared, and it says so."""
     validate(config)
     directory = run_path(config.out, config.env, config.bags, config.method, config.seed)
-    spec_file = directory / "spec.json"
+    spec_file, summary_file = directory / "spec.json", directory / "summary.json"
+    extend = False
     if directory.exists() and any(directory.iterdir()):
         if not config.resume:
             raise RlbrError(f"run directory {directory} exists; pass --resume to continue it "
                             "or choose another --out")
-        summary_file = directory / "summary.json"
-        if summary_file.exists():
-            summary = json.loads(summary_file.read_text())
-            if summary.get("status") == "finished":
+        saved = json.loads(spec_file.read_text())["config"] if spec_file.exists() else None
+        if saved is not None:
+            config = resumed_config(config, saved)
+        summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
+        if summary.get("status") == "finished":
+            if config.steps <= summary["env_step"]:
                 return summary
-        if spec_file.exists():
-            saved = json.loads(spec_file.read_text())["config"]
-            config = _resumed_config(config, saved)
+            if not checkpoint.exists(directory):
+                raise RlbrError(f"{directory} holds no checkpoint to extend the run from")
+        extend = saved is not None and config.steps > saved["steps"]
+        if not checkpoint.exists(directory):
+            if saved is not None or any((directory / name).exists() for name in RESTARTED):
+                print(f"rlbr: {directory} holds no checkpoint: the run starts over from step 0 "
+                      "with fresh logs", file=sys.stderr, flush=True)
+            start_over(directory)
     directory.mkdir(parents=True, exist_ok=True)
     if not spec_file.exists():
         write_json(spec_file, spec_record(config))
+    elif extend:
+        record = json.loads(spec_file.read_text())
+        record.setdefault("extended", []).append(
+            {"steps": [record["config"]["steps"], config.steps], "git_sha": git_sha()})
+        record["config"]["steps"] = config.steps
+        write_json(spec_file, record)
+        summary_file.unlink(missing_ok=True)
+    print(f"rlbr: {directory} on device {device()}", flush=True)
     return Trainer(config, directory).run(resume=config.resume)
-
-
-def _resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:
-    """A resumed run keeps its saved configuration (only how progress is shown may change)."""
-    restored = from_saved(saved)
-    return dataclasses.replace(restored, resume=True, no_progress=config.no_progress)

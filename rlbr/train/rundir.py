@@ -1,6 +1,10 @@
 """The run directory: where a run's spec, logs, checkpoint and summary live, and how they are written.
 
 <out>/<env>/<bags>/<method>/seed<k>/{spec.json, eval.csv, train.csv, tb/, checkpoint/, summary.json}
+
+The CSV logs are the record; TensorBoard's events (and W&B's history, with --wandb) are a view of
+them, rebuilt from the CSV rows whenever a session of the run starts. A resumed run cuts the CSV
+files back to the checkpoint it restores, so every log holds each row once.
 """
 
 from __future__ import annotations
@@ -8,7 +12,9 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import platform
+import shutil
 import subprocess
 import sys
 from importlib import metadata
@@ -20,9 +26,29 @@ PACKAGES = ("rlbr", "jax", "jaxlib", "flax", "optax", "numpy", "gymnasium", "muj
 
 
 def run_path(out: str, env: str, bags: str, method: str, seed: int) -> Path:
-    """The run directory of one (env, bags, method, seed); ':' is kept out of path names."""
-    clean = lambda s: s.replace(":", "_").replace("/", "_")  # noqa: E731
-    return Path(out) / clean(env) / clean(bags) / method / f"seed{seed}"
+    """The run directory of one (env, bags, method, seed): ':' and '/' in a name are written '_'
+    (dmc:cheetah-run is dmc_cheetah-run, fixed:25 is fixed_25)."""
+    return Path(out) / path_name(env) / path_name(bags) / path_name(method) / f"seed{seed}"
+
+
+def path_name(name: str) -> str:
+    """A name as a run directory's path writes it."""
+    return name.replace(":", "_").replace("/", "_")
+
+
+RESTARTED = ("eval.csv", "train.csv", "tb", "checkpoint", "summary.json", "redistribution.npz",
+             "wandb")
+"""What a run that starts over loses: everything but its spec.json and stdout.log."""
+
+
+def start_over(directory: Path, names=RESTARTED) -> None:
+    """Remove a run's logs and partial state so that it starts from step 0 with fresh logs."""
+    for name in names:
+        path = directory / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
 
 
 def write_json(path: Path, obj) -> None:
@@ -52,6 +78,16 @@ def versions() -> dict[str, str]:
     return found
 
 
+def device() -> str:
+    """The device JAX runs on, with how to get a GPU where it found none."""
+    import jax
+
+    found = jax.devices()[0]
+    if found.platform == "cpu":
+        return f"{found} (no GPU found; on an NVIDIA GPU: pip install 'rlbr[cuda]')"
+    return f"{found} ({getattr(found, 'device_kind', found.platform)})"
+
+
 def spec_record(config) -> dict:
     import jax
 
@@ -73,9 +109,12 @@ class CsvLog:
             with open(path, "w", newline="") as f:
                 csv.writer(f).writerow(columns)
 
-    def append(self, row: dict) -> None:
+    def append(self, row: dict) -> dict[str, str]:
+        """Write a row; returns it as written (as `read_csv` reads it back)."""
+        cells = [_fmt(row.get(c, "")) for c in self.columns]
         with open(self.path, "a", newline="") as f:
-            csv.writer(f).writerow([_fmt(row.get(c, "")) for c in self.columns])
+            csv.writer(f).writerow(cells)
+        return dict(zip(self.columns, cells))
 
     def size(self) -> int:
         return self.path.stat().st_size
@@ -95,3 +134,53 @@ def _fmt(value) -> str:
 def read_csv(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def scalars(kind: str, row: dict[str, str]) -> dict[str, float]:
+    """The TensorBoard and W&B scalars of one row of eval.csv (kind "eval") or train.csv."""
+    if kind == "eval":
+        return {"eval/return": float(row["return_mean"])}
+    return {f"train/{k}": float(v) for k, v in row.items() if k not in ("env_step", "wall_s") and v}
+
+
+class ScalarLog:
+    """TensorBoard events under tb/ (and a W&B run, with --wandb) of the CSV logs' rows: on
+    opening, the events are rebuilt from the rows the CSV files hold, then `write` adds each new
+    row as it is logged. So after a resume the events hold what the CSV files hold, no more."""
+
+    def __init__(self, directory: Path, config, logs: dict[str, CsvLog]):
+        from tensorboardX import SummaryWriter
+
+        shutil.rmtree(directory / "tb", ignore_errors=True)
+        self.tb = SummaryWriter(str(directory / "tb"))
+        self.wandb = _wandb_run(directory, config) if config.wandb else None
+        rows = [(int(row["env_step"]), order, kind, row)
+                for order, (kind, log) in enumerate(logs.items()) for row in read_csv(log.path)]
+        for _, _, kind, row in sorted(rows, key=lambda r: r[:2]):  # as the loop logs them
+            self.write(kind, row)
+
+    def write(self, kind: str, row: dict[str, str]) -> None:
+        step, values = int(row["env_step"]), scalars(kind, row)
+        for tag, value in values.items():
+            self.tb.add_scalar(tag, value, step)
+        if self.wandb is not None:
+            self.wandb.log(values, step=step)
+
+    def close(self) -> None:
+        self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def _wandb_run(directory: Path, config):
+    """A W&B run for this session of the run: every session is one W&B run of the group named by
+    the run directory, holding the run's whole history up to where the session stops."""
+    try:
+        import wandb
+    except ImportError:
+        from rlbr.errors import RlbrError
+
+        raise RlbrError("--wandb needs the wandb package: pip install 'rlbr[wandb]'") from None
+    name = "/".join(directory.parts[-4:])
+    return wandb.init(project=os.environ.get("WANDB_PROJECT", "rlbr"), group=name, name=name,
+                      dir=str(directory), config=dataclasses.asdict(config), reinit="create_new")
