@@ -1,11 +1,11 @@
-"""The training loop end to end: determinism, resume after a kill, every method, bad input."""
+"""The training loop end to end: determinism, every method, bad input, damaged checkpoints
+(resume after a kill: test_resume.py)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -17,13 +17,14 @@ import pytest
 from rlbr.agents.sac import SACConfig
 from rlbr.bench import BenchConfig, train_config
 from rlbr.cli import main
+from rlbr.errors import RlbrError
 from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
 from rlbr.methods.base import restore_pytree
 from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
-from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved
-from rlbr.train.loop import _resumed_config, train
+from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved, resumed_config
+from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, run_path
 
 TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, update_every=50,
@@ -119,39 +120,6 @@ def _wait_for_row(csv_path: Path, env_step: int, proc: subprocess.Popen) -> None
         assert proc.poll() is None, proc.communicate()
         assert time.time() < deadline, f"{csv_path} never reached step {env_step}"
         time.sleep(0.01)
-
-
-def test_interrupted_runs_resume_to_the_same_result(tmp_path):
-    """Kill one run (SIGKILL) after its first checkpoint and stop another (SIGTERM) mid-episode past
-    it; resuming each gives the eval.csv of a run that was never interrupted."""
-    flags = _flags(Path("."), **{"--steps": "1200"})[2:]
-    whole = _cli(["--out", "whole", *flags], tmp_path)
-    signals = {"killed": signal.SIGKILL, "stopped": signal.SIGTERM}
-    cuts = {name: _cli(["--out", name, *flags], tmp_path) for name in signals}
-    dirs = {name: run_path(str(tmp_path / name), "Pendulum-v1", "fixed:20", "uniform", 0)
-            for name in signals}
-    for name, signum in signals.items():
-        _wait_for(dirs[name] / "checkpoint" / "checkpoint.json", cuts[name])
-        if signum == signal.SIGTERM:  # past the periodic checkpoint: SIGTERM must write its own
-            _wait_for_row(dirs[name] / "train.csv", 300, cuts[name])
-        cuts[name].send_signal(signum)
-    for name, signum in signals.items():
-        _, err = cuts[name].communicate(timeout=120)
-        if signum == signal.SIGTERM:
-            assert cuts[name].returncode == 128 + signal.SIGTERM and "--resume" in err
-            checkpoint = json.loads((dirs[name] / "checkpoint" / "checkpoint.json").read_text())
-            assert checkpoint["step"] > 250
-        else:
-            assert cuts[name].returncode == -signal.SIGKILL
-        assert not (dirs[name] / "summary.json").exists()
-    resumed = [_cli(["--out", name, "--resume", *flags], tmp_path) for name in signals]
-    for proc in (*resumed, whole):
-        assert proc.wait(timeout=300) == 0, proc.communicate()
-    whole_dir = run_path(str(tmp_path / "whole"), "Pendulum-v1", "fixed:20", "uniform", 0)
-    for cut_dir in dirs.values():
-        assert (cut_dir / "eval.csv").read_text() == (whole_dir / "eval.csv").read_text()
-        steps = [int(r["env_step"]) for r in read_csv(cut_dir / "train.csv")]
-        assert steps == list(range(100, 1201, 100))  # no row lost or repeated across the resume
 
 
 def _error_line(capsys) -> str:
@@ -281,7 +249,11 @@ def test_runs_saved_before_a_default_changed_keep_the_value_they_ran_with(tmp_pa
         del saved["rbt"][field]
         expected = legacy_value if method != "uniform" else default
         assert getattr(from_saved(saved).rbt, field) == expected
-        assert getattr(_resumed_config(config, saved).rbt, field) == expected
+        if method == "uniform":  # a section the method never reads may take any value
+            assert getattr(resumed_config(config, saved).rbt, field) == default
+        else:  # a resume that names the other value is refused; one that names none keeps it
+            with pytest.raises(RlbrError, match=f"--rbt.{field.replace('_', '-')}"):
+                resumed_config(config, saved)
         directory = run_path(config.out, config.env, config.bags, method, config.seed)
         directory.mkdir(parents=True)
         (directory / "spec.json").write_text(json.dumps({"config": saved}))

@@ -6,14 +6,43 @@ actions live in [-1, 1] and every episode lasts 1000 steps unless the task itsel
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import warnings
+
 import gymnasium as gym
 import numpy as np
-from dm_control import suite
 from gymnasium.envs.registration import EnvSpec
 
 from rlbr.errors import RlbrError
 
+with warnings.catch_warnings():
+    # Without MUJOCO_GL, dm_control probes GLFW first, which warns that DISPLAY is missing on a
+    # headless machine before dm_control falls back to EGL or OSMesa; only that warning is hidden.
+    warnings.filterwarnings("ignore", message=r".*The DISPLAY environment variable is missing")
+    from dm_control import suite
+
 EPISODE_STEPS = 1000
+KNOWN_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+"""MuJoCo's warnings on the suite's own model files (dm_control logs them through absl): they
+are dm_control's to fix, and a user can do nothing about them."""
+
+
+class _DropKnown(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not any(text in record.getMessage() for text in KNOWN_WARNINGS)
+
+
+@contextlib.contextmanager
+def _quiet_known_warnings():
+    """KNOWN_WARNINGS dropped from absl's log while a suite model compiles; any other warning
+    still shows."""
+    logger, known = logging.getLogger("absl"), _DropKnown()
+    logger.addFilter(known)
+    try:
+        yield
+    finally:
+        logger.removeFilter(known)
 
 
 def check_task(domain: str, task: str) -> None:
@@ -43,7 +72,9 @@ class DMCEnv(gym.Env):
         check_task(domain, task)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise RlbrError(f"DMC tasks render only as 'rgb_array', got render_mode={render_mode!r}")
-        self._env = suite.load(domain, task, task_kwargs={"random": seed, "time_limit": float("inf")})
+        with _quiet_known_warnings():
+            self._env = suite.load(domain, task,
+                                   task_kwargs={"random": seed, "time_limit": float("inf")})
         self._random = self._env.task.random
         size = sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values())
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)

@@ -39,7 +39,6 @@ import hashlib
 import itertools
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -140,9 +139,9 @@ class Run:
 
     @property
     def name(self) -> str:
+        """The run's directory under --out, as on disk (dmc:cheetah-run is dmc_cheetah-run)."""
         c = self.config
-        return "/".join([*([self.variant] if self.variant else []),
-                         c.env, c.bags, c.method, f"seed{c.seed}"])
+        return str(run_path(self.variant, c.env, c.bags, c.method, c.seed))
 
     @property
     def id(self) -> str:

@@ -42,8 +42,9 @@ def register(cls: type[Method]) -> type[Method]:
     """Add a method under its `name` (usable as a class decorator)."""
     if not (isinstance(cls, type) and issubclass(cls, Method)) or not getattr(cls, "name", ""):
         raise TypeError(f"{cls!r} is not a Method subclass with a name")
-    if METHODS.get(cls.name, cls) is not cls:
-        raise ValueError(f"a method named {cls.name!r} is registered already")
+    known = METHODS.get(cls.name, cls)
+    if known.__qualname__ != cls.__qualname__:  # the same class imported again may replace itself
+        raise ValueError(f"a method named {cls.name!r} is registered already ({known!r})")
     METHODS[cls.name] = cls
     return cls
 

@@ -9,7 +9,6 @@ from a reset seeded by (seed, episode index), so a resumed run lands where an un
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 import io
 import json

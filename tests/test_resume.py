@@ -1,0 +1,132 @@
+"""Resume: a killed run (before or after its first checkpoint, with the default checkpoint
+cadence) resumes to logs (eval.csv, train.csv, TensorBoard) identical to an uninterrupted run's;
+a finished run extended to a larger --steps ends where a run of that budget ends; a resumed run
+refuses flags that differ from its spec.json."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import struct
+from pathlib import Path
+
+import pytest
+from tensorboardX.proto import event_pb2
+
+from rlbr.cli import main
+from rlbr.errors import RlbrError
+from rlbr.train.loop import train
+from rlbr.train.rundir import read_csv, run_path
+from test_train import _cli, _error_line, _flags, _wait_for, _wait_for_row, run_dir, tiny
+
+VOLATILE = ("wall_s", "steps_per_s")
+"""train.csv columns (and TensorBoard tags) that measure time, not learning."""
+
+
+def tensorboard_scalars(directory: Path) -> list[tuple[str, int, float]]:
+    """Every scalar of a run's tb/ folder as (tag, step, value), time measurements left out,
+    read from the TFRecord framing of its event files (u64 length, u32 crc, data, u32 crc)."""
+    found = []
+    for path in sorted((directory / "tb").iterdir()):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (length,) = struct.unpack_from("<Q", data, at)
+            event = event_pb2.Event.FromString(data[at + 12: at + 12 + length])
+            at += 12 + length + 4
+            for value in event.summary.value:
+                if value.tag.rpartition("/")[2] not in VOLATILE:
+                    found.append((value.tag, event.step, value.simple_value))
+    return sorted(found)
+
+
+def logs(directory: Path) -> dict:
+    """What a run logged: eval.csv as written, train.csv without its time columns, TensorBoard."""
+    train_rows = [{k: v for k, v in row.items() if k not in VOLATILE}
+                  for row in read_csv(directory / "train.csv")]
+    return {"eval": (directory / "eval.csv").read_text(), "train": train_rows,
+            "tb": tensorboard_scalars(directory)}
+
+
+def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path):
+    """SIGKILL before the first checkpoint (the resumed run says it starts over and starts its
+    logs afresh), SIGKILL with the default cadence (a checkpoint every tenth of the budget) after
+    its first checkpoint, and SIGTERM mid-episode (it writes its own checkpoint): each resumed run
+    logs exactly what the run that was never interrupted logs, each row once."""
+    flags = _flags(Path("."), **{"--steps": "1200"})[2:]
+    at = flags.index("--checkpoint-every")
+    default_cadence = flags[:at] + flags[at + 2:]
+    whole = _cli(["--out", "whole", *flags], tmp_path)
+    cuts = {"early": (signal.SIGKILL, [*default_cadence, "--checkpoint-every", "1100"]),
+            "killed": (signal.SIGKILL, default_cadence), "stopped": (signal.SIGTERM, flags)}
+    procs = {name: _cli(["--out", name, *args], tmp_path) for name, (_, args) in cuts.items()}
+    dirs = {name: run_path(str(tmp_path / name), "Pendulum-v1", "fixed:20", "uniform", 0)
+            for name in cuts}
+    for name, (signum, _) in cuts.items():
+        if name == "early":  # logged an evaluation, far from its first checkpoint (step 1100)
+            _wait_for_row(dirs[name] / "eval.csv", 300, procs[name])
+        else:
+            _wait_for(dirs[name] / "checkpoint" / "checkpoint.json", procs[name])
+            _wait_for_row(dirs[name] / "train.csv", 400, procs[name])
+        procs[name].send_signal(signum)
+    for name, (signum, _) in cuts.items():
+        _, err = procs[name].communicate(timeout=120)
+        assert procs[name].returncode == (-signum if signum == signal.SIGKILL else 128 + signum)
+        checkpoint = dirs[name] / "checkpoint" / "checkpoint.json"
+        if name == "early":
+            assert not checkpoint.exists() and read_csv(dirs[name] / "eval.csv")
+        else:
+            step = json.loads(checkpoint.read_text())["step"]
+            assert step > 0 and (name == "stopped" or step % 120 == 0)
+        assert not (dirs[name] / "summary.json").exists()
+    resumed = {name: _cli(["--out", name, "--resume", *args], tmp_path)
+               for name, (_, args) in cuts.items()}
+    assert whole.wait(timeout=300) == 0, whole.communicate()
+    expected = logs(run_path(str(tmp_path / "whole"), "Pendulum-v1", "fixed:20", "uniform", 0))
+    assert [int(r["env_step"]) for r in expected["train"]] == list(range(100, 1201, 100))
+    assert len(expected["tb"]) > 12
+    for name, proc in resumed.items():
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        assert ("starts over from step 0" in err) == (name == "early"), err
+        assert logs(dirs[name]) == expected, name
+
+
+def test_a_finished_run_extended_ends_where_the_longer_run_ends(tmp_path):
+    """A 400-step run resumed with --steps 600 gives the logs of a 600-step run: the replay
+    buffer grows to the new budget and the off-cadence final evaluation of the short run is
+    dropped. Asking for fewer steps than the run's budget is refused."""
+    whole = tiny(tmp_path / "whole", steps=600, eval_every=200, checkpoint_every=None)
+    short = tiny(tmp_path / "short", steps=450, eval_every=200, checkpoint_every=None)
+    assert train(whole)["env_step"] == 600
+    assert train(short)["env_step"] == 450
+    assert [int(r["env_step"]) for r in read_csv(run_dir(short) / "eval.csv")] == [200, 400, 450]
+    with pytest.raises(RlbrError, match="--steps 300 is below the run's budget of 450"):
+        train(dataclasses.replace(short, steps=300, resume=True))
+    summary = train(dataclasses.replace(short, steps=600, resume=True))
+    assert summary["status"] == "finished" and summary["env_step"] == 600
+    assert logs(run_dir(short)) == logs(run_dir(whole))
+    spec = json.loads((run_dir(short) / "spec.json").read_text())
+    assert spec["config"]["steps"] == 600 and spec["extended"][0]["steps"] == [450, 600]
+
+
+def test_resume_refuses_a_flag_that_differs_from_the_run(tmp_path, capsys):
+    """`--resume` keeps the run's config: a flag given with another value is refused, naming it;
+    flags left out take the run's values; how a run is shown and saved may change."""
+    flags = _flags(tmp_path, **{"--steps": "300"})
+    assert main(["train", *flags, "--sac.gamma", "0.95"]) == 0
+    directory = run_dir(tiny(tmp_path, steps=300))
+    (directory / "summary.json").unlink()  # as if it had been stopped after its last checkpoint
+    before = {p.name: p.read_bytes() for p in directory.iterdir() if p.is_file()}
+    capsys.readouterr()
+    for changed, named in ((["--sac.gamma", "0.9"], "--sac.gamma 0.9 differs from the run's 0.95"),
+                           (["--profile", "paper"], "--profile paper differs"),
+                           (["--rbt.width", "8"], "--rbt.width 8 differs from the run's 64")):
+        assert main(["train", *flags, "--resume", *changed]) == 2
+        assert named in _error_line(capsys)
+        assert {p.name: p.read_bytes() for p in directory.iterdir() if p.is_file()} == before
+    at = flags.index("--sac.hidden-dims")  # left out: the run's own (32, 32) and 0.95 are kept
+    same = [*flags[:at], *flags[at + 3:], "--checkpoint-every", "50", "--resume"]
+    assert main(["train", *same]) == 0
+    assert json.loads((directory / "summary.json").read_text())["status"] == "finished"
+    assert json.loads((directory / "spec.json").read_text())["config"]["sac"]["gamma"] == 0.95
