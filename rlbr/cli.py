@@ -34,7 +34,7 @@ def _profile_of(args: list[str]) -> str:
 TRAIN_DESCRIPTION = "Train SAC on rewards redistributed from bags."
 SECTION_HELP = """
 method sections: {sections}
-  each method's own settings, as --SECTION.FIELD (e.g. --sac.batch-size 128, --rbt.width 128);
+  each method's own settings, as --SECTION.FIELD (e.g. --sac.batch-size 128, --hc.reg-coef 5);
   rlbr train --help SECTION lists one section's flags, rlbr train --help-all every flag.
 """
 
