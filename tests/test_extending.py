@@ -1,0 +1,131 @@
+"""The README's "Extending" section, item by item: an environment and a method of your own
+(examples/) trained through `rlbr train`, the README's Python snippet run from a folder of your
+own, the extras for a GPU and for Weights & Biases (offline), and quiet DeepMind Control."""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rlbr.buffer import ReplayBuffer
+from rlbr.cli import main
+from rlbr.methods import METHODS
+from rlbr.train.config import TrainConfig
+from rlbr.train.loop import train
+from rlbr.train.rundir import read_csv, run_path, scalars
+from test_train import TINY_FLAGS, run_dir, tiny
+
+REPO = Path(__file__).parent.parent
+EXAMPLES = REPO / "examples"
+
+
+def test_an_own_env_and_method_train_through_rlbr_train(tmp_path, monkeypatch, capsys):
+    """From the folder that holds them, as the README says: `--env line_env:Line-v0` and
+    `--method last_half:last-half` import the modules, which register the env and the method."""
+    monkeypatch.chdir(EXAMPLES)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(EXAMPLES))])
+    flags = [*TINY_FLAGS, "--out", str(tmp_path), "--env", "line_env:Line-v0", "--bags", "fixed:10",
+             "--method", "last_half:last-half", "--steps", "300", "--eval-every", "300"]
+    try:
+        assert main(["train", *flags]) == 0
+    finally:
+        METHODS.pop("last-half", None)
+        for module in ("line_env", "last_half"):
+            sys.modules.pop(module, None)
+    out = capsys.readouterr().out
+    directory = tmp_path / "line_env_Line-v0" / "fixed_10" / "last_half_last-half" / "seed0"
+    assert f"{directory} on device" in out and f"results in {directory}" in out
+    rows = read_csv(directory / "eval.csv")
+    assert [r["env_step"] for r in rows] == ["300"] and np.isfinite(float(rows[0]["return_mean"]))
+
+
+def _load_example(name: str):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_example_method_gives_each_bag_its_reward_on_its_last_half(monkeypatch):
+    monkeypatch.setattr("rlbr.methods.METHODS", dict(METHODS))  # registered into a copy
+    LastHalf = _load_example("last_half").LastHalf
+    buffer = ReplayBuffer(64, 1, 1)
+    for t in range(12):
+        buffer.add(np.zeros(1), np.zeros(1), np.zeros(1), 1.0, False, False, 0, t)
+    bags = [(0, 4, 5.0), (5, 5, -2.0), (6, 11, 3.0)]  # lengths 5, 1 and 6
+    for start, end, reward in bags:
+        buffer.add_bag(start, end, reward)
+    buffer.mark_settled(12)
+    LastHalf(TrainConfig(), 1, 1).label(buffer, buffer.bags(), 0, 12)
+    expected = [0, 0, 5 / 3, 5 / 3, 5 / 3, -2, 0, 0, 0, 1, 1, 1]
+    np.testing.assert_allclose(buffer.reward[:12], expected, rtol=1e-6)
+    for start, end, reward in bags:  # every bag's labels sum to its reward
+        assert np.isclose(buffer.reward[start:end + 1].sum(), reward)
+
+
+def test_the_readme_snippet_runs_from_a_folder_of_your_own(tmp_path):
+    """Beside a clone (a folder `rlbr/` holding the repository), a script in its own folder
+    imports the installed package, as the README's Extending section says to do."""
+    readme = (REPO / "README.md").read_text()
+    snippet = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
+    (tmp_path / "rlbr" / "rlbr").mkdir(parents=True)  # the clone, beside the scripts' folder
+    scripts = tmp_path / "scripts"
+    scripts.mkdir()
+    (scripts / "snippet.py").write_text(snippet + "print('ran', obs.shape)\n")
+    done = subprocess.run([sys.executable, "snippet.py"], cwd=scripts, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "MUJOCO_GL": "egl"})
+    assert done.returncode == 0 and "ran" in done.stdout, done.stderr
+    assert "Extending" in readme and "shadow" in readme
+
+
+def test_the_extras_install_jax_for_cuda_12_and_wandb():
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert any(dep.startswith("jax[cuda12]") for dep in extras["cuda"])
+    assert any(dep.startswith("wandb") for dep in extras["wandb"])
+    assert any(dep.startswith("wandb") for dep in extras["test"])  # so that CI runs the W&B test
+
+
+def test_wandb_offline_logs_what_the_csv_files_hold(tmp_path, monkeypatch):
+    wandb = pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    logged = []
+    log = wandb.sdk.wandb_run.Run.log
+
+    def recording(self, data, step=None, **kwargs):
+        logged.append((step, dict(data)))
+        return log(self, data, step=step, **kwargs)
+
+    monkeypatch.setattr(wandb.sdk.wandb_run.Run, "log", recording)
+    config = tiny(tmp_path, steps=300, eval_every=150, wandb=True)
+    assert train(config)["status"] == "finished"
+    directory = run_dir(config)
+    expected = sorted([(int(r["env_step"]), scalars("eval", r)) for r in read_csv(directory / "eval.csv")]
+                      + [(int(r["env_step"]), scalars("train", r))
+                         for r in read_csv(directory / "train.csv")], key=lambda e: e[0])
+    assert sorted(logged, key=lambda e: e[0]) == expected and len(expected) == 5
+    assert list((directory / "wandb").glob("offline-run-*"))  # the run W&B can sync later
+
+
+def test_dmc_prints_no_known_warning_and_other_warnings_still_show(caplog):
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    code = "import rlbr; e = rlbr.make_env('dmc:cheetah-run'); e.reset(seed=0); print('built')"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=120, cwd=REPO)
+    assert done.returncode == 0 and "built" in done.stdout, done.stderr
+    assert "settotalmass" not in done.stderr and "DISPLAY" not in done.stderr, done.stderr
+    from rlbr.envs.dmc import _quiet_known_warnings
+
+    with caplog.at_level(logging.WARNING, logger="absl"), _quiet_known_warnings():
+        logging.getLogger("absl").warning("compiler attribute 'settotalmass' is deprecated and ...")
+        logging.getLogger("absl").warning("another warning")
+    assert [r.getMessage() for r in caplog.records] == ["another warning"]
