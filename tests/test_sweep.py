@@ -62,7 +62,7 @@ bags: [fixed:20, traj]
 methods: [uniform, sac]
 seeds: [0, 1, 2]
 steps: 1000
-overrides: {eval_every: 500, sac: {hidden_dims: [32, 32]}, sac.gamma: 0.98}
+overrides: {eval_every: 500, start_steps: 500, sac: {hidden_dims: [32, 32]}, sac.gamma: 0.98}
 vary: {sac.batch_size: [32, 64]}
 """
 
@@ -76,7 +76,7 @@ def test_grid_expands_into_runs_with_stable_ids(tmp_path):
             first.config.sac.gamma, first.config.sac.batch_size) == (1000, 500, (32, 32), 0.98, 32)
     assert first.dir == run_dir(tmp_path / "out" / "sac.batch_size=32", "Pendulum-v1", "fixed:20",
                                 "uniform")
-    assert first.name == "sac.batch_size=32/Pendulum-v1/fixed:20/uniform/seed0"
+    assert first.name == "sac.batch_size=32/Pendulum-v1/fixed_20/uniform/seed0"  # as on disk
     assert {r.config.sac.batch_size for r in sweep.runs} == {32, 64}
     ids = [r.id for r in sweep.runs]
     assert len(set(ids)) == len(ids) and all(len(i) == 10 for i in ids)
@@ -84,6 +84,9 @@ def test_grid_expands_into_runs_with_stable_ids(tmp_path):
     assert [r.id for r in load_sweep(write(tmp_path, GRID), tmp_path / "elsewhere").runs] == ids
     changed = load_sweep(write(tmp_path, GRID.replace("sac.gamma: 0.98", "sac.gamma: 0.97")))
     assert not {r.id for r in changed.runs} & set(ids)
+    # how often a run checkpoints changes none of its results: no part of its identity
+    cadence = GRID.replace("eval_every: 500,", "eval_every: 500, checkpoint_every: 77,")
+    assert [r.id for r in load_sweep(write(tmp_path, cadence), tmp_path / "out").runs] == ids
     assert changed.out == Path("runs") / "grid"
 
 
@@ -99,8 +102,8 @@ profile: paper
     full = load_sweep(path).runs[0].config
     assert (full.steps, full.start_steps, full.update_every) == (1_000_000, 10_000, 1000)
     small = load_sweep(path, scale=0.01).runs[0].config
-    assert (small.steps, small.start_steps, small.checkpoint_every, small.log_every) == (
-        10_000, 100, 200, 10)
+    assert (small.steps, small.start_steps, small.log_every) == (10_000, 100, 10)
+    assert small.checkpoint_every is None and small.checkpoint_steps == 1000  # a tenth of steps
     assert small.eval_every == 500  # 5000 * 0.01 = 50 would evaluate 200 times: at most 20
     assert small.update_every == 1000 and small.eval_episodes == full.eval_episodes
     assert load_sweep(path, steps=10_000).runs[0].config == small
@@ -125,12 +128,12 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------------ bad specs
-BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps: 300\n"
+BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps: 5000\n"
 
 
 @pytest.mark.parametrize("text, where, problem", [
     (BASE + "seed: [1]\n", "6: seed", "unknown key"),
-    (BASE.replace("steps: 300\n", ""), "1: steps", "missing"),
+    (BASE.replace("steps: 5000\n", ""), "1: steps", "missing"),
     (BASE.replace("[Pendulum-v1]", "[Pendulum-v1, NoSuchEnv-v0]"), "1: envs", "unknown environment"),
     (BASE.replace("[Pendulum-v1]", "[CartPole-v1]"), "1: envs", "continuous (Box) actions"),
     (BASE.replace("[traj]", "[traj, fixed:0]"), "2: bags", "bag length must be >= 1"),
@@ -139,7 +142,7 @@ BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps
     (BASE.replace("seeds: [0]", "seeds: [0, zero]"), "4: seeds", "expected int items"),
     (BASE.replace("seeds: [0]", "seeds: [0, 0]"), "4: seeds", "listed twice"),
     (BASE + "steps: 400\n", "6: steps", "given twice"),
-    (BASE.replace("steps: 300", "steps: -3"), "5: steps", "must be positive"),
+    (BASE.replace("steps: 5000", "steps: -3"), "5: steps", "must be positive"),
     (BASE + "profile: fast\n", "6: profile", "unknown profile"),
     (BASE + "overrides:\n  eval_every: 100\n  sac:\n    hidden: [32]\n", "9: overrides.sac.hidden",
      "unknown field 'hidden' of SACConfig"),

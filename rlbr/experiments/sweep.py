@@ -367,7 +367,8 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
 
 def scaled(config: TrainConfig, factor: float) -> TrainConfig:
     """The run `factor` times as long, its step cadences alike (see the module docstring)."""
-    values = {name: max(round(getattr(config, name) * factor), 1) for name in SCALED}
+    values = {name: max(round(getattr(config, name) * factor), 1) for name in SCALED
+              if getattr(config, name) is not None}  # checkpoint_every None: a tenth of steps
     values["start_steps"] = round(config.start_steps * factor)
     values["eval_every"] = max(values["eval_every"], -(-values["steps"] // MAX_SCALED_EVALS))
     return dataclasses.replace(config, **values)
