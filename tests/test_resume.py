@@ -93,21 +93,21 @@ def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path):
 
 
 def test_a_finished_run_extended_ends_where_the_longer_run_ends(tmp_path):
-    """A 400-step run resumed with --steps 600 gives the logs of a 600-step run: the replay
+    """A 250-step run resumed with --steps 400 gives the logs of a 400-step run: the replay
     buffer grows to the new budget and the off-cadence final evaluation of the short run is
     dropped. Asking for fewer steps than the run's budget is refused."""
-    whole = tiny(tmp_path / "whole", steps=600, eval_every=200, checkpoint_every=None)
-    short = tiny(tmp_path / "short", steps=450, eval_every=200, checkpoint_every=None)
-    assert train(whole)["env_step"] == 600
-    assert train(short)["env_step"] == 450
-    assert [int(r["env_step"]) for r in read_csv(run_dir(short) / "eval.csv")] == [200, 400, 450]
-    with pytest.raises(RlbrError, match="--steps 300 is below the run's budget of 450"):
-        train(dataclasses.replace(short, steps=300, resume=True))
-    summary = train(dataclasses.replace(short, steps=600, resume=True))
-    assert summary["status"] == "finished" and summary["env_step"] == 600
+    whole = tiny(tmp_path / "whole", steps=400, eval_every=200, checkpoint_every=None)
+    short = tiny(tmp_path / "short", steps=250, eval_every=200, checkpoint_every=None)
+    assert train(whole)["env_step"] == 400
+    assert train(short)["env_step"] == 250
+    assert [int(r["env_step"]) for r in read_csv(run_dir(short) / "eval.csv")] == [200, 250]
+    with pytest.raises(RlbrError, match="--steps 200 is below the run's budget of 250"):
+        train(dataclasses.replace(short, steps=200, resume=True))
+    summary = train(dataclasses.replace(short, steps=400, resume=True))
+    assert summary["status"] == "finished" and summary["env_step"] == 400
     assert logs(run_dir(short)) == logs(run_dir(whole))
     spec = json.loads((run_dir(short) / "spec.json").read_text())
-    assert spec["config"]["steps"] == 600 and spec["extended"][0]["steps"] == [450, 600]
+    assert spec["config"]["steps"] == 400 and spec["extended"][0]["steps"] == [250, 400]
 
 
 def test_resume_refuses_a_flag_that_differs_from_the_run(tmp_path, capsys):

@@ -35,6 +35,7 @@ class TrainConfig:
     running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
     for the methods whose agent is SAC on per-step labels."""
     seed: int = 0
+    """Seeds everything random in the run (>= 0)."""
     steps: int = 20_000
     """Environment steps of the whole run."""
     profile: str = "default"
@@ -49,7 +50,7 @@ class TrainConfig:
     """Also log to Weights & Biases (pip install 'rlbr[wandb]'; WANDB_MODE=offline: no account)."""
 
     start_steps: int = 5_000
-    """Uniformly random actions before the first update."""
+    """Uniformly random actions before the first update (at most --steps)."""
     update_every: int = 50
     """Environment steps between update bursts."""
     updates_per_step: float = 1.0
@@ -72,7 +73,6 @@ class TrainConfig:
     """Our BiPaRS-MGL variant (rlbr/methods/shaping.py)."""
     lirpg: LIRPGConfig = LIRPGConfig()
     """PPO with a learned intrinsic reward; run it with --start-steps 0 (rlbr/methods/lirpg.py)."""
-
 
     @property
     def checkpoint_steps(self) -> int:
