@@ -20,9 +20,9 @@ from rlbr.cli import main
 from rlbr.errors import RlbrError
 from rlbr.experiments.sweep import Run, run_status
 from rlbr.methods import METHODS, Method
-from rlbr.methods.base import restore_pytree
 from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.rbt import RBTConfig
+from rlbr.pytrees import restore_pytree
 from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved, resumed_config
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, run_path
