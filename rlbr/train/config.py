@@ -11,9 +11,11 @@ import typing
 
 from rlbr.agents.sac import SACConfig
 from rlbr.errors import RlbrError
-from rlbr.methods import rbt, shaping
+from rlbr.methods import diaster, rbt, shaping
+from rlbr.methods.diaster import DiasterConfig
 from rlbr.methods.hc import HCConfig
 from rlbr.methods.lirpg import LIRPGConfig
+from rlbr.methods.lrr import LRRConfig
 from rlbr.methods.rbt import RBTConfig
 from rlbr.methods.rnd import RNDConfig
 from rlbr.methods.rrd import RRDConfig
@@ -28,8 +30,13 @@ class TrainConfig:
     """Gymnasium id with a Box action space, or dmc:DOMAIN-TASK."""
     bags: str = "traj"
     """Bag protocol (dense, fixed:L, traj, range:LO-HI, arbitrary:LO-HI:GLO..GHI, short, long, narrow, broad)."""
+    bag_reward: str = "sum"
+    """What a bag reports of its step rewards: sum, mean, max, min or discounted:G (the
+    G-discounted sum from the bag's first step). Methods that assume sums refuse what they cannot
+    read; oracle and evaluation always use the true step return."""
     method: str = "uniform"
-    """oracle, sac, uniform, ircr, rrd, rbt, rbt-nobidir, rbt-nostate, rbt-none, hc, rnd, shaping, lirpg, or MODULE:NAME."""
+    """oracle, sac, uniform, ircr, rrd, rrd-unbiased, diaster, lrr, rbt, rbt-nobidir, rbt-nostate,
+    rbt-none, hc, rnd, shaping, lirpg, or MODULE:NAME for a method that MODULE registers."""
     reward_norm: typing.Literal["none", "bag-rate"] = "none"
     """none, or bag-rate: SAC sees each per-step label r as (r - m) / (M - m), with m and M the
     running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
@@ -65,6 +72,9 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     sac: SACConfig = SACConfig()
     rrd: RRDConfig = RRDConfig()
+    """Shared by rrd and rrd-unbiased (which forces bias_correction on)."""
+    diaster: DiasterConfig = DiasterConfig()
+    lrr: LRRConfig = LRRConfig()
     rbt: RBTConfig = RBTConfig()
     """Shared by rbt and its ablations (rbt-nobidir, rbt-nostate, rbt-none)."""
     hc: HCConfig = HCConfig()
@@ -88,7 +98,7 @@ PROFILES = {
     "default": {},
     # methods.md §3.5 and §5: 1e4 random steps, bursts of 1000 updates every 1000 steps, 1e6 steps.
     "paper": {"steps": 1_000_000, "start_steps": 10_000, "update_every": 1000, "rbt": rbt.PAPER,
-              "shaping": shaping.PAPER},
+              "shaping": shaping.PAPER, "diaster": diaster.PAPER},
 }
 
 
