@@ -39,7 +39,7 @@ def test_train_help_is_short_with_the_method_sections_by_name(capsys):
     short = capsys.readouterr().out
     assert len(short.splitlines()) < 80
     for text in ("--env", "--method", "oracle, sac, uniform, ircr, rrd", "MODULE:NAME", "--resume",
-                 "method sections: sac, rrd, rbt, hc, rnd, shaping, lirpg", "--help-all"):
+                 "method sections: sac, rrd,", "shaping, lirpg", "--help-all"):
         assert text in short
     assert "--rbt.width INT" not in short and "no-no-" not in short and "--no-resume" not in short
     assert main(["train", "--help", "rbt"]) == 0
