@@ -19,6 +19,7 @@ commands:
   sweep   run a grid of runs from a YAML spec, here or on SLURM (rlbr sweep --help)
   report  tables and plots of run directories (rlbr report --help)
   bench   time the env, the buffer, SAC updates and the whole loop (rlbr bench --help)
+  redistribute  fit a method on logged steps with bag rewards, no env (rlbr redistribute --help)
 """
 
 

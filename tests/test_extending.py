@@ -21,7 +21,7 @@ from rlbr.cli import main
 from rlbr.methods import METHODS
 from rlbr.train.config import TrainConfig
 from rlbr.train.loop import train
-from rlbr.train.rundir import read_csv, run_path, scalars
+from rlbr.train.rundir import read_csv, scalars
 from test_train import TINY_FLAGS, run_dir, tiny
 
 REPO = Path(__file__).parent.parent
