@@ -370,8 +370,7 @@ def test_trains_end_to_end(method, tmp_path):
 
 
 def test_train_help_lists_every_method(capsys):
-    with pytest.raises(SystemExit):
-        main(["train", "--help"])
+    assert main(["train", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.replace("│", " ").split())
     for name in METHODS:
         assert f" {name}," in text or f" {name} (" in text, name
