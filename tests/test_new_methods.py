@@ -360,6 +360,7 @@ SMALL = {"lrr": ["--lrr.hidden-dims", "32", "32"],
          "rrd-unbiased": ["--rrd.hidden-dims", "32", "32"]}
 
 
+@pytest.mark.slow  # test_train.py's every-method test trains these through the loop too
 @pytest.mark.parametrize("method", ["rrd-unbiased", "diaster", "lrr"])
 def test_trains_end_to_end(method, tmp_path):
     assert main(["train", "--method", method, "--out", str(tmp_path), *TINY, *SMALL[method]]) == 0

@@ -23,6 +23,10 @@ TINY_SET = [a for k, v in TINY_RBT.items()
             for a in ("--set", f"rbt.{k}={'null' if v is None else v}")]
 CONFIG = TrainConfig(rbt=RBTConfig(**TINY_RBT, pack=None))  # pack: rlbr.offline's default
 METHODS = offline.offline_methods()
+CORE = ("uniform", "rrd", "rbt", "lrr")
+"""The methods that every data source is tried with in the default suite; the others are tried
+on cut bags there and on every source under `-m slow` (their fitting code is the same)."""
+EVERY_SOURCE = [pytest.param(m, marks=() if m in CORE else pytest.mark.slow) for m in METHODS]
 LENGTHS = (30, 45, 25, 40)
 
 
@@ -90,7 +94,7 @@ def test_every_method_on_cut_bags(method, tmp_path, capsys):
     assert_bag_sums(result, result["bag_start"], result["bag_end"])
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", EVERY_SOURCE)
 def test_every_method_on_explicit_overlapping_bags(method, tmp_path, capsys):
     a = with_explicit_bags(arrays())
     np.savez(tmp_path / "log.npz", **a)
@@ -131,7 +135,7 @@ def minari_log(tmp_path, monkeypatch):
     return a
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", EVERY_SOURCE)
 def test_every_method_on_a_local_minari_dataset(method, minari_log, capsys):
     import minari
 

@@ -9,6 +9,7 @@ import dataclasses
 import json
 import signal
 import struct
+import time
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,7 @@ from rlbr.cli import main
 from rlbr.errors import RlbrError
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, run_path
-from test_train import _cli, _error_line, _flags, _wait_for, _wait_for_row, run_dir, tiny
+from test_train import _cli, _error_line, _flags, _has_row, run_dir, tiny
 
 VOLATILE = ("wall_s", "steps_per_s")
 """train.csv columns (and TensorBoard tags) that measure time, not learning."""
@@ -62,13 +63,26 @@ def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path):
     procs = {name: _cli(["--out", name, *args], tmp_path) for name, (_, args) in cuts.items()}
     dirs = {name: run_path(str(tmp_path / name), "Pendulum-v1", "fixed:20", "uniform", 0)
             for name in cuts}
-    for name, (signum, _) in cuts.items():
-        if name == "early":  # logged an evaluation, far from its first checkpoint (step 1100)
-            _wait_for_row(dirs[name] / "eval.csv", 300, procs[name])
-        else:
-            _wait_for(dirs[name] / "checkpoint" / "checkpoint.json", procs[name])
-            _wait_for_row(dirs[name] / "train.csv", 400, procs[name])
-        procs[name].send_signal(signum)
+
+    def ready(name: str) -> bool:
+        """`early` logged an evaluation, far from its first checkpoint (step 1100); the others
+        hold a checkpoint and have gone on past it."""
+        if name == "early":
+            return _has_row(dirs[name] / "eval.csv", 300)
+        return ((dirs[name] / "checkpoint" / "checkpoint.json").exists()
+                and _has_row(dirs[name] / "train.csv", 400))
+
+    # Each run is signalled as soon as it is ready, all watched at once, so that none runs on
+    # to its end while the test waits for another.
+    pending, deadline = set(cuts), time.time() + 240
+    while pending:
+        for name in sorted(pending):
+            assert procs[name].poll() is None, (name, procs[name].communicate())
+            if ready(name):
+                procs[name].send_signal(cuts[name][0])
+                pending.discard(name)
+        assert time.time() < deadline, f"never ready: {sorted(pending)}"
+        time.sleep(0.01)
     for name, (signum, _) in cuts.items():
         _, err = procs[name].communicate(timeout=120)
         assert procs[name].returncode == (-signum if signum == signal.SIGKILL else 128 + signum)

@@ -122,9 +122,13 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240) -> None:
         time.sleep(0.05)
 
 
+def _has_row(csv_path: Path, env_step: int) -> bool:
+    return csv_path.exists() and f"\n{env_step}," in csv_path.read_text()
+
+
 def _wait_for_row(csv_path: Path, env_step: int, proc: subprocess.Popen) -> None:
     deadline = time.time() + 240
-    while not (csv_path.exists() and f"\n{env_step}," in csv_path.read_text()):
+    while not _has_row(csv_path, env_step):
         assert proc.poll() is None, proc.communicate()
         assert time.time() < deadline, f"{csv_path} never reached step {env_step}"
         time.sleep(0.01)
