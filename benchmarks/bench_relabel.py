@@ -25,8 +25,7 @@ from bench_buffer import add_steps
 
 from rlbr.agents import sac
 from rlbr.buffer import DeviceMirror, ReplayBuffer
-from rlbr.methods.rbt import RBT
-from rlbr.train.config import TrainConfig, apply_profile
+from rlbr.train.config import TrainConfig, apply_profile, build_method
 
 OBS, ACT = 17, 6
 
@@ -63,7 +62,7 @@ def main() -> None:
                               relabel_batch=args.relabel_batch or config.rbt.relabel_batch)
     config = dataclasses.replace(config, bags="fixed:100", rbt=rbt)
     c = config.rbt
-    method = RBT(config, OBS, ACT)
+    method = build_method(config, OBS, ACT)
     refresh = buf.size if c.refresh_steps is None else c.refresh_steps
     lo = buf.settled - c.train_every
 

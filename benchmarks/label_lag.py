@@ -16,17 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rlbr.methods import METHODS
 from rlbr.methods.diagnostics import pearson
 from rlbr.methods.rbt import RBT
 from rlbr.train import checkpoint
-from rlbr.train.config import from_saved
+from rlbr.train.config import build_method, from_saved
 
 
 def label_lag(run: Path, slices: int = 10) -> dict:
     config = from_saved(json.loads((run / "spec.json").read_text())["config"])
     _, state, buffer = checkpoint.load(run)
-    method = METHODS[config.method](config, buffer.obs_dim, buffer.act_dim)
+    method = build_method(config, buffer.obs_dim, buffer.act_dim)
     method.load_state_dict(state["method"])
     idx = np.arange(buffer.oldest, buffer.settled)
     rows = buffer.rows(idx)

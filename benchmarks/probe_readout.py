@@ -19,7 +19,7 @@ import numpy as np
 
 from rlbr.methods import rbt
 from rlbr.train import checkpoint
-from rlbr.train.config import from_saved
+from rlbr.train.config import build_method, from_saved
 
 
 def bag_error(learner: rbt.RBTLearner, windows) -> float:
@@ -42,7 +42,7 @@ def main() -> None:
     config = dataclasses.replace(config, rbt=dataclasses.replace(
         config.rbt, least_squares_readout=True, readout_ridge=args.ridge))
     for lr in args.lr:
-        method = rbt.RBT(config, buffer.obs.shape[1], buffer.action.shape[1])
+        method = build_method(config, buffer.obs.shape[1], buffer.action.shape[1])
         method.load_state_dict(state["method"])
         method._solve_readout(buffer)
         learner = method.learner.replace(config=dataclasses.replace(method.rbt, lr=lr))

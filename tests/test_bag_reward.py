@@ -12,9 +12,9 @@ from rlbr.bags import cut_episode, parse_bag_reward
 from rlbr.cli import main
 from rlbr.envs import make_env
 from rlbr.errors import RlbrError
-from rlbr.methods import METHODS, make_method
+from rlbr.methods import METHODS
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, build_method
 from rlbr.train.loop import validate
 
 AGGREGATES = ["sum", "mean", "max", "min", "discounted:0.9", "discounted:1"]
@@ -131,14 +131,14 @@ def test_rbt_reads_mean_labels_as_sums_and_discounted_ones_with_its_weights():
 
     buffer = filled("fixed:7")
     windows = buffer.sample_windows(np.random.default_rng(0), 4, 16)
-    mean = make_method(TrainConfig(method="rbt", bags="fixed:7", bag_reward="mean"), 3, 1)
+    mean = build_method(TrainConfig(method="rbt", bags="fixed:7", bag_reward="mean"), 3, 1)
     scaled = mean._as_sums(windows)
     length = windows.bag_hi - windows.bag_lo + 1
     np.testing.assert_allclose(scaled.bag_reward, windows.bag_reward * length)
-    discounted = make_method(TrainConfig(method="rbt", bags="fixed:7",
+    discounted = build_method(TrainConfig(method="rbt", bags="fixed:7",
                                          bag_reward="discounted:0.9"), 3, 1)
     assert discounted.learner.bag_gamma == 0.9 and discounted._as_sums(windows) is windows
-    assert make_method(TrainConfig(method="rbt", bags="fixed:7"), 3, 1).learner.bag_gamma == 1.0
+    assert build_method(TrainConfig(method="rbt", bags="fixed:7"), 3, 1).learner.bag_gamma == 1.0
 
 
 def test_a_refusal_is_one_line_and_writes_nothing(tmp_path, capsys):
@@ -155,7 +155,7 @@ def test_uniform_labels_each_step_with_the_constant_of_the_aggregate(aggregate):
 
     bag_reward = parse_bag_reward(aggregate)
     buffer = filled("fixed:7")  # bags of summed rewards: only their lengths matter here
-    method = make_method(TrainConfig(method="uniform", bag_reward=aggregate, bags="fixed:7"), 3, 1)
+    method = build_method(TrainConfig(method="uniform", bag_reward=aggregate, bags="fixed:7"), 3, 1)
     bags = buffer.bags()
     method.receive(buffer, bags, 0, buffer.total)
     idx, segment = buffer.bag_steps(bags.id)

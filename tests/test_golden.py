@@ -2,10 +2,11 @@
 the eval.csv and the deterministic columns of train.csv recorded in tests/golden/. They guard
 refactors that promise to change no behaviour.
 
-XLA's CPU arithmetic depends on its thread count and the library versions, so each run is pinned
-to one core, and the files are compared only under the versions they were recorded with (the
-test is skipped, saying which differ, elsewhere). Record them anew, after a change that is meant
-to alter results, with:
+XLA's CPU arithmetic depends on its thread count, the library versions and the CPU it compiles
+for (its instruction sets), so each run is pinned to one core, the files are kept per CPU in
+tests/golden/<cpu>/, and they are compared only under the versions they were recorded with (the
+test is skipped, saying why, elsewhere). Record them for this CPU from the code before a change,
+or anew after a change that is meant to alter results, with:
 
     RLBR_RECORD_GOLDEN=1 python -m pytest tests/test_golden.py -n 0
 """
@@ -13,6 +14,7 @@ to alter results, with:
 from __future__ import annotations
 
 import csv
+import hashlib
 import importlib.metadata
 import json
 import os
@@ -22,7 +24,17 @@ from pathlib import Path
 
 import pytest
 
-GOLDEN = Path(__file__).parent / "golden"
+def _cpu() -> tuple[str, str]:
+    """(a short id of this CPU, its model name): a hash of the model name and its flags."""
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
+    model = fields.get("model name\t", fields.get("model name", "unknown")).strip()
+    flags = " ".join(sorted(fields.get("flags\t\t", fields.get("flags", "")).split()))
+    return hashlib.sha1(f"{model}|{flags}".encode()).hexdigest()[:12], model
+
+
+CPU, CPU_MODEL = _cpu()
+GOLDEN = Path(__file__).parent / "golden" / CPU
 VERSIONS = ("jax", "jaxlib", "numpy", "flax", "optax", "mujoco", "gymnasium")
 TIMING = {"wall_s", "steps_per_s"}
 """train.csv columns that measure the machine, not the run."""
@@ -59,6 +71,9 @@ def _run(method: str, out: Path) -> Path:
 def test_golden_run(method, tmp_path):
     recorded = GOLDEN / "versions.json"
     if not RECORD:
+        if not recorded.exists():
+            pytest.skip(f"no golden files for this CPU ({CPU_MODEL}, id {CPU}); record them "
+                        "from the code before a change with RLBR_RECORD_GOLDEN=1")
         want = json.loads(recorded.read_text())
         differ = {k: f"{want.get(k)} recorded, {v} here" for k, v in _versions().items()
                   if want.get(k) != v}
@@ -66,7 +81,8 @@ def test_golden_run(method, tmp_path):
             pytest.skip(f"golden files recorded under other versions: {differ}")
     run = _run(method, tmp_path)
     if RECORD:
-        GOLDEN.mkdir(exist_ok=True)
+        GOLDEN.mkdir(parents=True, exist_ok=True)
+        (GOLDEN / "cpu.txt").write_text(CPU_MODEL + "\n")
         (GOLDEN / f"{method}.eval.csv").write_bytes((run / "eval.csv").read_bytes())
         (GOLDEN / f"{method}.train.json").write_text(
             json.dumps(_deterministic_rows(run / "train.csv"), indent=0) + "\n")

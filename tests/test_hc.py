@@ -11,9 +11,8 @@ import pytest
 from rlbr.agents.sac import SACConfig
 from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import DeviceMirror, ReplayBuffer
-from rlbr.methods import hc
+from rlbr.methods import RunFacts, hc
 from rlbr.methods.hc import HC, HCConfig
-from rlbr.train.config import TrainConfig
 from resume_check import assert_resumes_exactly
 
 OBS, ACT = 3, 2
@@ -23,7 +22,7 @@ TINY_SAC = SACConfig(hidden_dims=(32, 32), batch_size=32)
 
 
 def make(bags: str, config: HCConfig = TINY_HC) -> HC:
-    return HC(TrainConfig(bags=bags, sac=TINY_SAC, hc=config), OBS, ACT)
+    return HC(config, RunFacts(bags=parse_bags(bags), sac=TINY_SAC), OBS, ACT)
 
 
 def fill(method: HC, spec: str, episodes: int, length: int, seed: int = 0) -> ReplayBuffer:

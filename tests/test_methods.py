@@ -10,8 +10,7 @@ import pytest
 from rlbr.agents import sac
 from rlbr.bags import cut_episode
 from rlbr.buffer import DeviceMirror, ReplayBuffer
-from rlbr.methods import make_method
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, build_method
 from resume_check import assert_resumes_exactly
 
 
@@ -35,7 +34,7 @@ def labelled(method: str, spec: str, chunks: int = 3, reward_norm: str = "none")
     buffer = filled(spec)
     config = TrainConfig(method=method, bags=spec, reward_norm=reward_norm,
                          sac=sac.SACConfig(hidden_dims=(32, 32), batch_size=32))
-    m = make_method(config, 3, 1)
+    m = build_method(config, 3, 1)
     cuts = np.linspace(0, buffer.bags_total, chunks + 1).astype(int)
     steps = np.linspace(0, buffer.total, chunks + 1).astype(int)
     for i in range(chunks):
@@ -95,7 +94,7 @@ def test_ircr_labels_and_normalises_as_the_authors():
     assert normalised.min() == pytest.approx(0.0, abs=1e-6)
     assert normalised.max() == pytest.approx(1.0, abs=1e-6)
     state = method.state_dict()
-    fresh = make_method(TrainConfig(method="ircr"), 3, 1)
+    fresh = build_method(TrainConfig(method="ircr"), 3, 1)
     fresh.load_state_dict(state)
     assert fresh.reward_affine() == method.reward_affine()
 
@@ -114,7 +113,7 @@ def test_bag_rate_norm_maps_the_bag_rates_onto_0_1_and_keeps_the_labels(method):
     assert (scale * rates + shift).min() == pytest.approx(0.0, abs=1e-6)
     assert (scale * rates + shift).max() == pytest.approx(1.0, abs=1e-6)
     assert labelled(method, spec)[1].reward_affine() == (1.0, 0.0)  # off by default
-    fresh = make_method(TrainConfig(method=method, reward_norm="bag-rate"), 3, 1)
+    fresh = build_method(TrainConfig(method=method, reward_norm="bag-rate"), 3, 1)
     assert fresh.reward_affine() == (1.0, 0.0)  # the identity until a bag closes
 
 

@@ -15,10 +15,10 @@ from scipy import stats
 from rlbr.bags import parse_bag_reward
 from rlbr.buffer import ReplayBuffer
 from rlbr.cli import main
-from rlbr.methods import METHODS, make_method
+from rlbr.methods import METHODS
 from rlbr.methods import diaster as dia
 from rlbr.methods import lrr, rrd
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, build_method
 from resume_check import assert_resumes_exactly
 
 AGGREGATES = ["sum", "mean", "discounted:0.9"]
@@ -118,9 +118,9 @@ def test_every_exact_decomposition_is_a_zero_of_the_expected_unbiased_loss():
 
 def test_rrd_unbiased_is_rrd_with_the_correction_and_subset_draws():
     config = TrainConfig(method="rrd-unbiased")
-    method = make_method(config, 3, 1)
+    method = build_method(config, 3, 1)
     assert method.rrd.bias_correction and method.rrd.sampling == "subset"
-    plain = make_method(TrainConfig(method="rrd"), 3, 1)
+    plain = build_method(TrainConfig(method="rrd"), 3, 1)
     assert not plain.rrd.bias_correction and plain.rrd.sampling == "code"
     assert isinstance(method, METHODS["rrd"])
 
@@ -243,7 +243,7 @@ def test_diaster_learns_the_uniform_reward_of_constant_bags(aggregate):
     config = TrainConfig(method="diaster", bag_reward=aggregate, diaster=dia.DiasterConfig(
         gru_dim=16, hidden_dims=(32,), lr=3e-3, bags=16, psi_steps=20, phi_steps=200,
         phi_batch=80, sample=False))  # 16 bags of 5 steps: φ regresses on all of them
-    method = make_method(config, 3, 1)
+    method = build_method(config, 3, 1)
     buffer = constant_buffer(bag_reward=aggregate)
     rng = np.random.default_rng(0)
     for _ in range(5):
@@ -341,7 +341,7 @@ def test_mean_labels_are_sum_labels_times_the_bag_length():
 
 def test_lrr_learns_the_uniform_reward_of_constant_bags_and_reports_a_std():
     config = TrainConfig(method="lrr", lrr=lrr.LRRConfig(hidden_dims=(32,), lr=3e-3))
-    method = make_method(config, 3, 1)
+    method = build_method(config, 3, 1)
     buffer = constant_buffer()
     method.fit(buffer, rrd.settled_bags(buffer), np.random.default_rng(0), 400)
     mean, std = method.predict(buffer, 0, buffer.total), method.predict_std(buffer, 0, buffer.total)

@@ -9,9 +9,8 @@ import pytest
 
 from rlbr.agents import sac
 from rlbr.buffer import DeviceMirror, ReplayBuffer
-from rlbr.methods import rnd
+from rlbr.methods import RunFacts, rnd
 from rlbr.methods.rnd import RND, RNDConfig
-from rlbr.train.config import TrainConfig
 from resume_check import assert_resumes_exactly
 
 OBS, ACT = 3, 2
@@ -20,7 +19,7 @@ TINY_SAC = sac.SACConfig(hidden_dims=(32, 32), batch_size=64)
 
 
 def make(config: RNDConfig = TINY_RND) -> RND:
-    return RND(TrainConfig(sac=TINY_SAC, rnd=config), OBS, ACT)
+    return RND(config, RunFacts(sac=TINY_SAC), OBS, ACT)
 
 
 def fill(n: int, shift: float = 0.0, seed: int = 0) -> ReplayBuffer:

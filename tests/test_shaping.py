@@ -10,9 +10,8 @@ import pytest
 
 from rlbr.agents.sac import SACConfig
 from rlbr.buffer import ReplayBuffer
-from rlbr.methods import shaping
+from rlbr.methods import RunFacts, shaping
 from rlbr.methods.shaping import Shaping, ShapingAgent, ShapingConfig
-from rlbr.train.config import TrainConfig
 from resume_check import assert_resumes_exactly
 
 TINY_SHAPING = ShapingConfig(hidden_dims=(32, 32), upper_every=100, episodes=4)
@@ -42,8 +41,7 @@ def _buffer(episode_lengths, capacity):
 
 
 def test_labels_are_the_bag_reward_at_its_end_and_its_uniform_share():
-    config = TrainConfig(seed=0, sac=SACConfig(hidden_dims=(8,)), shaping=TINY_SHAPING)
-    method = Shaping(config, 1, 1)
+    method = Shaping(TINY_SHAPING, RunFacts(seed=0, sac=SACConfig(hidden_dims=(8,))), 1, 1)
     buffer = _buffer([10], capacity=16)
     for start, end, reward in [(0, 3, 4.0), (2, 5, 8.0), (8, 9, 1.0)]:  # overlap; gap 6..7
         buffer.add_bag(start, end, reward)

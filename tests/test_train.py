@@ -88,6 +88,9 @@ def test_every_method_trains_end_to_end(tmp_path, method):
     assert "nan" not in (run_dir(config) / "train.csv").read_text()  # undefined is left blank
     spec = json.loads((run_dir(config) / "spec.json").read_text())
     assert spec["config"]["method"] == method and "jax" in spec["versions"]
+    own = METHODS[method].section  # spec.json holds sac and only the method's own section
+    assert {k for k, v in spec["config"].items() if isinstance(v, dict)} == {"sac"} | (
+        {own} if own else set())
     assert list((run_dir(config) / "tb").iterdir())
     case_study = run_dir(config) / "redistribution.npz"
     assert case_study.exists() == (METHODS[method].predict is not Method.predict)

@@ -18,7 +18,8 @@ _LOG2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-def _dense(features: int, gain: float = _SQRT2) -> nn.Dense:
+def dense(features: int, gain: float = _SQRT2) -> nn.Dense:
+    """A Dense layer with orthogonal weights of gain `gain` and zero biases."""
     init = nn.initializers
     return nn.Dense(features, kernel_init=init.orthogonal(gain), bias_init=init.zeros)
 
@@ -32,7 +33,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for i, features in enumerate(self.dims):
-            x = _dense(features)(x)
+            x = dense(features)(x)
             if i + 1 < len(self.dims) or self.activate_final:
                 x = nn.relu(x)
         return x
@@ -49,8 +50,8 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         x = MLP(self.hidden_dims, activate_final=True)(obs)
-        mean = _dense(self.act_dim, gain=1.0)(x)
-        log_std = jnp.clip(_dense(self.act_dim, gain=1.0)(x), self.log_std_min, self.log_std_max)
+        mean = dense(self.act_dim, gain=1.0)(x)
+        log_std = jnp.clip(dense(self.act_dim, gain=1.0)(x), self.log_std_min, self.log_std_max)
         return mean, log_std
 
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rlbr.agents.networks import _dense
+from rlbr.agents.networks import dense
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -28,8 +28,8 @@ class TanhMLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for features in self.hidden_dims:
-            x = jnp.tanh(_dense(features)(x))
-        return _dense(self.out_dim, self.out_gain)(x)
+            x = jnp.tanh(dense(features)(x))
+        return dense(self.out_dim, self.out_gain)(x)
 
 
 class GaussianPolicy(nn.Module):

@@ -17,8 +17,11 @@
 | lirpg     | lirpg.py  | not SAC: PPO on a learned r_in(s, a) (meta-gradient from R(B) at the bag end) |
 | shaping   | shaping.py | R(B) at the bag end + z(s, a)·R(B)/|B|, z learnt by MGL (our BiPaRS variant) |
 
-A method of your own is a `Method` subclass with a `name`, added with `register`; a module that
-registers it at import is named on the command line as `--method MODULE:NAME` (examples/).
+Each method is built from its own config section (the TrainConfig field its `section` names) and
+a `RunFacts` of the few run facts it reads (seed, parsed bag spec and bag reward, SAC config, ...);
+rlbr.train.config.build_method assembles both from a run's config. A method of your own is a
+`Method` subclass with a `name`, added with `register`; a module that registers it at import is
+named on the command line as `--method MODULE:NAME` (examples/).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from __future__ import annotations
 import importlib
 
 from rlbr.errors import RlbrError
-from rlbr.methods.base import Method
+from rlbr.methods.base import Method, RunFacts
 from rlbr.methods.diaster import Diaster
 from rlbr.methods.hc import HC
 from rlbr.methods.ircr import IRCR
@@ -71,8 +74,4 @@ def get_method(name: str) -> type[Method]:
     return METHODS[key]
 
 
-def make_method(config, obs_dim: int, act_dim: int) -> Method:
-    return get_method(config.method)(config, obs_dim, act_dim)
-
-
-__all__ = ["METHODS", "Method", "get_method", "make_method", "register"]
+__all__ = ["METHODS", "Method", "RunFacts", "get_method", "register"]

@@ -8,14 +8,38 @@ the agent (HC, LIRPG, Shaping, RND) override the agent hooks instead of touching
 
 from __future__ import annotations
 
-from typing import ClassVar
+import dataclasses
+from typing import Any, ClassVar
 
 import jax
 import numpy as np
 
 from rlbr.agents import sac
-from rlbr.bags import parse_bag_reward
+from rlbr.bags import SUM, BagReward, BagSpec, parse_bags
 from rlbr.buffer import BagTable, DeviceMirror, ReplayBuffer
+
+
+@dataclasses.dataclass(frozen=True)
+class RunFacts:
+    """The facts of the run that a method reads besides its own config section: everything else
+    of the run's config (its env, budget, schedule, logging) stays with the training loop."""
+
+    seed: int = 0
+    """Seeds the method's model and its random draws."""
+    bags: BagSpec = parse_bags("traj")
+    """The parsed bag protocol (the longest bag sets some models' shapes)."""
+    bag_reward: BagReward = SUM
+    """The parsed --bag-reward: what R(B) reports of the bag's step rewards."""
+    sac: sac.SACConfig = sac.SACConfig()
+    """The agent's config, for methods that build SAC or a variant of it."""
+    reward_norm: str = "none"
+    """--reward-norm (see Method.reward_affine)."""
+    update_every: int = 50
+    """Environment steps between update bursts."""
+    updates_per_step: float = 1.0
+    """SAC gradient steps per environment step (a burst is update_every x this)."""
+    buffer_size: int = 1_000_000
+    """The replay buffer's capacity in steps."""
 
 
 class RunningRange:
@@ -45,7 +69,13 @@ class RunningRange:
 
 
 class Method:
+    """A reward-redistribution method, built as `cls(settings, run, obs_dim, act_dim)`:
+    `settings` is its own config section (the TrainConfig field named `section`; None for
+    methods without one) and `run` the RunFacts it reads."""
+
     name: ClassVar[str]
+    section: ClassVar[str | None] = None
+    """The TrainConfig field that holds this method's settings (e.g. "rbt"), or None."""
     metric_names: ClassVar[tuple[str, ...]] = sac.METRIC_NAMES
     """Columns of train.csv: the agent's metrics, then the reward model's."""
     random_warmup: ClassVar[bool] = True
@@ -61,10 +91,10 @@ class Method:
     agent and no environment: what rlbr.offline (`rlbr redistribute`) fits. Such a method's r̂
     is `predict` where it learns one, else the label it writes."""
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        self.config = config
+    def __init__(self, settings: Any, run: RunFacts, obs_dim: int, act_dim: int):
+        self.settings, self.run = settings, run
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.bag_reward = parse_bag_reward(getattr(config, "bag_reward", "sum"))
+        self.bag_reward = run.bag_reward
         """The parsed --bag-reward (rlbr.bags.BagReward)."""
         self.bag_rates = RunningRange()
         """Extrema of the uniform share (R(B)/|B| for sums, BagReward.constant otherwise) over
@@ -115,13 +145,13 @@ class Method:
         """(scale, shift) applied to the per-step label when SAC samples it. With --reward-norm
         bag-rate it is (r - m) / (M - m), m and M the extrema of R(B)/|B|: ircr's min-max map,
         brought to the per-step scale so that any redistribution can be seen through it."""
-        if self.config.reward_norm == "bag-rate":
+        if self.run.reward_norm == "bag-rate":
             return self.bag_rates.affine()
         return 1.0, 0.0
 
     # --- agent ---------------------------------------------------------------------------
     def create_agent(self, key: jax.Array):
-        return sac.SAC.create(key, self.obs_dim, self.act_dim, self.config.sac)
+        return sac.SAC.create(key, self.obs_dim, self.act_dim, self.run.sac)
 
     def update_agent(self, agent, mirror: DeviceMirror, buffer: ReplayBuffer, num_updates: int):
         scale, shift = self.reward_affine()

@@ -247,15 +247,17 @@ def train_phi(learner: DiasterLearner, obs, action, target):
 
 
 class Diaster(OnTheFlyReward):
-    """Diaster on bags. Reads `config.diaster` (a DiasterConfig) and what OnTheFlyReward reads."""
+    """Diaster on bags. Its settings are a DiasterConfig (`--diaster.*`); reads what OnTheFlyReward
+    reads."""
 
     name = "diaster"
+    section = "diaster"
     metric_names = sac.METRIC_NAMES + ("diaster_psi_loss", "diaster_phi_loss") + RECOVERY_METRICS
     bag_rewards = ("sum", "mean", "discounted")
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        self.diaster: DiasterConfig = config.diaster
-        super().__init__(config, obs_dim, act_dim, self.diaster)
+    def __init__(self, settings: DiasterConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.diaster: DiasterConfig = settings
         self.learner = DiasterLearner.create(self.init_key, obs_dim, act_dim, self.diaster)
         self.next_round = 0  # env step from which the next training round is due
 

@@ -66,7 +66,7 @@ from flax import struct
 
 from rlbr.agents import sac
 from rlbr.agents.networks import QNetwork
-from rlbr.bags import parse_bags
+from rlbr.bags import BagSpec
 from rlbr.buffer import DeviceMirror, ReplayBuffer, device_scatter
 from rlbr.errors import RlbrError
 from rlbr.methods.simple import BagEnd
@@ -109,10 +109,9 @@ class Layout(NamedTuple):
     norm: float  # position normaliser
 
 
-def longest_interval(text: str) -> int | None:
+def longest_interval(spec: BagSpec) -> int | None:
     """The longest interval a bag spec can make, None for whole-episode bags: a bag, plus the
     gap before it where gaps are allowed (gap steps join the next interval)."""
-    spec = parse_bags(text)
     return None if spec.hi is None else spec.hi + max(spec.gap_hi, 0)
 
 
@@ -372,20 +371,22 @@ class IntervalMirror:
 
 
 class HC(BagEnd):
-    """Our HC port. Reads `config.hc` (an HCConfig), `config.sac` and `config.bags`; labels like
+    """Our HC port. Its settings are an HCConfig (`--hc.*`); reads the run's SAC config and bag
+    spec. Labels like
     `sac` (R(B) on the bag's last step) and keeps the interval columns beside the buffer."""
 
     name = "hc"
+    section = "hc"
     bag_rewards = ("sum",)
     """Its Σ b_φ regulariser assumes sums; the weighted forms of methods-new.md §4.3 are not
     built, so other aggregates are refused."""
     normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        super().__init__(config, obs_dim, act_dim)
-        self.hc: HCConfig = config.hc
-        self.bound = longest_interval(config.bags)  # None: whole-episode bags
+    def __init__(self, settings: HCConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.hc: HCConfig = settings
+        self.bound = longest_interval(run.bags)  # None: whole-episode bags
         self.norm = float(self.bound or self.hc.max_interval)
         self.longest = 1  # longest labelled interval (sets the layout of whole-episode bags)
         self.position: np.ndarray | None = None  # per ring row, allocated with the first label
@@ -427,7 +428,7 @@ class HC(BagEnd):
 
     # --- agent ---------------------------------------------------------------------------
     def create_agent(self, key):
-        return HCAgent.create(key, self.obs_dim, self.act_dim, self.config.sac, self.hc)
+        return HCAgent.create(key, self.obs_dim, self.act_dim, self.run.sac, self.hc)
 
     def update_agent(self, agent, mirror, buffer, num_updates):
         self.attach(buffer)

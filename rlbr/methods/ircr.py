@@ -20,8 +20,8 @@ class IRCR(Method):
     normalisable = False  # it has its own normaliser, of R(B)
     redistributes = True
 
-    def __init__(self, config, obs_dim, act_dim):
-        super().__init__(config, obs_dim, act_dim)
+    def __init__(self, settings, run, obs_dim, act_dim):
+        super().__init__(settings, run, obs_dim, act_dim)
         self.bag_sums = RunningRange()
 
     def label(self, buffer, bags, lo, hi):

@@ -303,24 +303,26 @@ def mean_action(agent: LIRPGAgent, obs: jax.Array) -> jax.Array:
 
 
 class LIRPG(BagEnd):
-    """LIRPG with the `sac` label as r_ex. Reads `config.lirpg` (an LIRPGConfig); `num_updates`
+    """LIRPG with the `sac` label as r_ex. Its settings are an LIRPGConfig (`--lirpg.*`); reads the
+    run's buffer size and update interval. `num_updates`
     (SAC's measure) is ignored: a PPO iteration's size is the rollout's."""
 
     name = "lirpg"
+    section = "lirpg"
     normalisable = False  # its agent is not SAC on per-step labels
     metric_names = METRICS
     random_warmup = False
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        super().__init__(config, obs_dim, act_dim)
-        self.lirpg: LIRPGConfig = config.lirpg
+    def __init__(self, settings: LIRPGConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.lirpg: LIRPGConfig = settings
         n, m = self.lirpg.rollout_steps, self.lirpg.num_minibatches
         if n <= 0 or m <= 0 or n % m:
             raise RlbrError(f"lirpg.num_minibatches ({m}) must divide lirpg.rollout_steps ({n})")
-        if config.buffer_size < n + config.update_every:  # else the ring may evict a rollout
+        if run.buffer_size < n + run.update_every:  # else the ring may evict a rollout
             raise RlbrError(f"--buffer-size must hold a rollout and an update interval "
-                            f"({n} + {config.update_every} steps) for lirpg")
-        capacity = n + config.update_every  # a full rollout waits at most update_every steps
+                            f"({n} + {run.update_every} steps) for lirpg")
+        capacity = n + run.update_every  # a full rollout waits at most update_every steps
         self.actions = np.zeros((capacity, act_dim), np.float32)
         self.logp = np.zeros(capacity, np.float32)
         self.start = 0  # absolute index of the pending rollout's first step

@@ -192,15 +192,16 @@ def mean_std(learner: LRRLearner, buffer: ReplayBuffer, idx: np.ndarray,
 
 
 class LRR(OnTheFlyReward):
-    """LRR on bags. Reads `config.lrr` (an LRRConfig) and what OnTheFlyReward reads."""
+    """LRR on bags. Its settings are an LRRConfig (`--lrr.*`); reads what OnTheFlyReward reads."""
 
     name = "lrr"
+    section = "lrr"
     metric_names = sac.METRIC_NAMES + ("lrr_loss", "lrr_residual") + RECOVERY_METRICS
     bag_rewards = ("sum", "mean", "discounted")
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        self.lrr: LRRConfig = config.lrr
-        super().__init__(config, obs_dim, act_dim, self.lrr)
+    def __init__(self, settings: LRRConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.lrr: LRRConfig = settings
         self.learner = LRRLearner.create(self.init_key, obs_dim, act_dim, self.lrr)
 
     def fit(self, buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,

@@ -45,7 +45,6 @@ import optax
 from flax import serialization, struct
 
 from rlbr.agents import sac
-from rlbr.bags import parse_bags
 from rlbr.buffer import ReplayBuffer, Windows, lay_windows, next_fit
 from rlbr.errors import RlbrError
 from rlbr.methods.diagnostics import pearson, recovery
@@ -536,11 +535,12 @@ def uniform_share(buffer: ReplayBuffer, idx: np.ndarray) -> np.ndarray:
 class RBT(Uniform):
     """The Reward Bag Transformer; labels like `uniform` until its model is first trained.
 
-    Reads its hyper-parameters from `config.rbt` (an RBTConfig) and the bag protocol from
-    `config.bags`; `config.seed` seeds the model.
+    Its settings are an RBTConfig (`--rbt.*`); it reads the run's bag spec (the longest bag sets
+    its window) and seed (which seeds the model).
     """
 
     name = "rbt"
+    section = "rbt"
     bag_rewards = ("sum", "mean", "discounted")
     """Linear aggregates (methods-new.md §4.3): the bag loss (and the least-squares readout)
     becomes (Σ_B G^(t−b) r̂_t − R(B))² for discounted:G, and (Σ_B r̂ − |B|·R(B))² for mean;
@@ -549,18 +549,18 @@ class RBT(Uniform):
     state_head = True
     metric_names = sac.METRIC_NAMES + TRAIN_METRICS + RECOVERY_METRICS
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        super().__init__(config, obs_dim, act_dim)
-        self.rbt: RBTConfig = config.rbt
+    def __init__(self, settings: RBTConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.rbt: RBTConfig = settings
         if self.rbt.micro_batches < 1 or self.rbt.batch_size % self.rbt.micro_batches:
             raise RlbrError(f"rbt: micro_batches ({self.rbt.micro_batches}) must divide "
                             f"batch_size ({self.rbt.batch_size})")
-        key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
+        key = jax.random.fold_in(jax.random.PRNGKey(run.seed), INIT_STREAM)
         self.learner = RBTLearner.create(key, obs_dim, act_dim, self.rbt, self.bidirectional,
                                          self.state_head)
         if self.bag_reward.kind == "discounted":
             self.learner = self.learner.replace(bag_gamma=self.bag_reward.gamma)
-        bound = parse_bags(config.bags).max_len or 1
+        bound = run.bags.max_len or 1
         self.window = min(max(self.rbt.min_window, bound), self.rbt.max_episode_steps)
         self.trained = False
         self.last_train = 0  # env step of the last training round

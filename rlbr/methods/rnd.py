@@ -175,17 +175,18 @@ def update_sac(agent: sac.SAC, learner: RNDLearner, data: dict[str, jax.Array],
 
 
 class RND(BagEnd):
-    """SAC on the `sac` method's labels plus the RND bonus. Reads `config.rnd` (an RNDConfig) and
-    `config.seed`."""
+    """SAC on the `sac` method's labels plus the RND bonus. Its settings are an RNDConfig
+    (`--rnd.*`); reads the run's seed."""
 
     name = "rnd"
+    section = "rnd"
     normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        super().__init__(config, obs_dim, act_dim)
-        key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
-        self.learner = RNDLearner.create(key, obs_dim, config.rnd)
+    def __init__(self, settings: RNDConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        key = jax.random.fold_in(jax.random.PRNGKey(run.seed), INIT_STREAM)
+        self.learner = RNDLearner.create(key, obs_dim, settings)
         self.obs_moments = (0, np.zeros(obs_dim), np.zeros(obs_dim))  # float64, of next_obs
         self.obs_seen = 0  # absolute: stored steps before this are in obs_moments
 

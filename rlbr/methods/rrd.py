@@ -341,18 +341,17 @@ class OnTheFlyReward(Method):
     rrd, rrd-unbiased, lrr and diaster. A subclass sets `self.learner` (a pytree with `params`
     and a `net` called as net.apply(params, obs, action, next_obs)) and implements `fit`; its
     config section `settings` has `recovery_every`, `recovery_steps` and, for methods that train
-    in every burst, `updates_per_agent_update`. Reads `config.update_every`,
-    `config.updates_per_step` (the SAC updates per burst, which set the reward steps per burst)
-    and `config.seed`."""
+    in every burst, `updates_per_agent_update`. Reads the run's `update_every` and
+    `updates_per_step` (the SAC updates per burst, which set the reward steps per burst) and
+    `seed`."""
 
     redistributes = True
     metric_names = sac.METRIC_NAMES + RECOVERY_METRICS
 
-    def __init__(self, config, obs_dim: int, act_dim: int, settings):
-        super().__init__(config, obs_dim, act_dim)
-        self.settings = settings
-        self.init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), INIT_STREAM)
-        sac_updates = round(config.update_every * config.updates_per_step)
+    def __init__(self, settings, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.init_key = jax.random.fold_in(jax.random.PRNGKey(run.seed), INIT_STREAM)
+        sac_updates = round(run.update_every * run.updates_per_step)
         per_update = getattr(settings, "updates_per_agent_update", None)
         self.steps_per_update = None if per_update is None else round(sac_updates * per_update)
         """Gradient steps per burst; None: the method's own schedule (`due`, `fit`'s default)."""
@@ -410,23 +409,24 @@ class OnTheFlyReward(Method):
 
 
 class RRD(OnTheFlyReward):
-    """RRD on bags. Reads `config.rrd` (an RRDConfig) and what OnTheFlyReward reads."""
+    """RRD on bags. Its settings are an RRDConfig (`--rrd.*`); reads what OnTheFlyReward reads."""
 
     name = "rrd"
+    section = "rrd"
     metric_names = sac.METRIC_NAMES + ("rrd_loss",) + RECOVERY_METRICS
     bag_rewards = ("sum", "mean", "discounted")
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        self.rrd: RRDConfig = self.section(config.rrd)
-        super().__init__(config, obs_dim, act_dim, self.rrd)
+    def __init__(self, settings: RRDConfig, run, obs_dim: int, act_dim: int):
+        self.rrd: RRDConfig = self.resolve(settings)
+        super().__init__(self.rrd, run, obs_dim, act_dim)
         if self.rrd.bias_correction and self.rrd.sample_size < 2:
             raise RlbrError(f"{self.name}: bias_correction needs sample_size >= 2 "
                             "(a sample variance)")
         self.learner = RRDLearner.create(self.init_key, obs_dim, act_dim, self.rrd)
 
     @staticmethod
-    def section(rrd: RRDConfig) -> RRDConfig:
-        """The RRDConfig this variant runs: `config.rrd` with its sampling resolved."""
+    def resolve(rrd: RRDConfig) -> RRDConfig:
+        """The RRDConfig this variant runs: `--rrd.*` with its sampling resolved."""
         return dataclasses.replace(rrd, sampling=rrd.sampling or "code")
 
     def fit(self, buffer: ReplayBuffer, table: BagTable, rng: np.random.Generator,
@@ -445,10 +445,10 @@ class RRD(OnTheFlyReward):
 
 class RRDUnbiased(RRD):
     """RRD-unbiased (methods-new.md §1): RRD with the bias correction always on, reading
-    `config.rrd`; bags shorter than K are drawn whole unless `rrd.sampling` says `code`."""
+    `--rrd.*`; bags shorter than K are drawn whole unless `rrd.sampling` says `code`."""
 
     name = "rrd-unbiased"
 
     @staticmethod
-    def section(rrd: RRDConfig) -> RRDConfig:
+    def resolve(rrd: RRDConfig) -> RRDConfig:
         return dataclasses.replace(rrd, bias_correction=True, sampling=rrd.sampling or "subset")

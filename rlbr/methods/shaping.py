@@ -55,7 +55,7 @@ METRICS = ("true_critic_loss", "shaping_weight", "upper_loss")
 @dataclasses.dataclass(frozen=True)
 class ShapingConfig:
     """Our BiPaRS-MGL hyper-parameters. BiPaRS publishes none for this setting (§7.5, §9), so all
-    are ours ([I]); `PAPER` holds the values §7.5 proposes. SAC and Q_true use `config.sac`."""
+    are ours ([I]); `PAPER` holds the values §7.5 proposes. SAC and Q_true use the run's `--sac.*`."""
 
     hidden_dims: tuple[int, ...] = (256, 256)
     """Weight network z_φ, ReLU, sigmoid output ([I] §7.5)."""
@@ -257,16 +257,17 @@ def episode_windows(buffer: ReplayBuffer, rng: np.random.Generator, count: int,
 
 
 class Shaping(Method):
-    """Our BiPaRS-MGL on SAC. Reads `config.shaping` (a ShapingConfig), `config.sac` and
-    `config.seed`."""
+    """Our BiPaRS-MGL on SAC. Its settings are a ShapingConfig (`--shaping.*`); reads the run's
+    SAC config and seed."""
 
     name = "shaping"
+    section = "shaping"
     normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
-    def __init__(self, config, obs_dim: int, act_dim: int):
-        super().__init__(config, obs_dim, act_dim)
-        self.shaping: ShapingConfig = config.shaping
+    def __init__(self, settings: ShapingConfig, run, obs_dim: int, act_dim: int):
+        super().__init__(settings, run, obs_dim, act_dim)
+        self.shaping: ShapingConfig = settings
         if not 0.0 < self.shaping.init_weight < 1.0:
             raise RlbrError(f"shaping.init_weight must lie in (0, 1) (a sigmoid's output), got "
                             f"{self.shaping.init_weight}")
@@ -315,7 +316,7 @@ class Shaping(Method):
         return len(self.rewards)
 
     def create_agent(self, key):
-        return ShapingAgent.create(key, self.obs_dim, self.act_dim, self.config.sac, self.shaping)
+        return ShapingAgent.create(key, self.obs_dim, self.act_dim, self.run.sac, self.shaping)
 
     def update_agent(self, agent, mirror, buffer, num_updates):
         c = self.shaping
@@ -326,7 +327,7 @@ class Shaping(Method):
             self.next_upper = buffer.total + c.upper_every
         elif buffer.total >= self.next_upper:
             length = min(c.horizon, 1 << (min(self.longest, c.horizon) - 1).bit_length())
-            rng = np.random.default_rng([self.config.seed, RNG_STREAM, self.upper_count])
+            rng = np.random.default_rng([self.run.seed, RNG_STREAM, self.upper_count])
             rows, mask = episode_windows(buffer, rng, c.episodes, length)
             agent, loss = upper_step(agent, mirror.arrays, rewards, *where, rows, mask)
             self.upper_loss, self.upper_count = float(loss), self.upper_count + 1

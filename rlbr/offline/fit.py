@@ -104,7 +104,7 @@ def offline_config():
     """The TrainConfig whose method sections rlbr.offline fits with by default: the training
     defaults, except that rbt packs its windows when that pays (RBTConfig.pack = None), as
     logged episodes often are much shorter than the longest bag's window."""
-    from rlbr.train.config import TrainConfig
+    from rlbr.train.config import TrainConfig  # the edge: a method's sections live there
 
     config = TrainConfig()
     return dataclasses.replace(config, rbt=dataclasses.replace(config.rbt, pack=None))
@@ -124,9 +124,11 @@ def fit(method: str, data: LoggedData, *, steps: int = 1000, seed: int = 0,
                         f"{', '.join(offline_methods())}")
     if steps < 0:
         raise RlbrError(f"steps must be >= 0, got {steps}")
+    from rlbr.train.config import build_method
+
     config = offline_config() if config is None else config
     config = dataclasses.replace(config, method=method, seed=seed, bags=data.bag_spec or "traj")
-    model = Fitted(METHODS[method](config, data.obs.shape[1], data.actions.shape[1]), data,
+    model = Fitted(build_method(config, data.obs.shape[1], data.actions.shape[1]), data,
                    np.random.default_rng(seed))
     model.train(steps)
     return model

@@ -8,6 +8,8 @@ checkpoint/
 `checkpoint.json` is the commit point: it is replaced atomically only after everything it names is
 on disk, and the files of the previous generation stay until then, so a crash at any moment leaves
 the previous checkpoint whole. Loading verifies every checksum before any of the run is touched.
+This module only writes and reads: what a run's state is, the Trainer says (`state_dict`,
+`load_state_dict`), with the agent's, the method's and the buffer's own parts.
 """
 
 from __future__ import annotations
@@ -16,58 +18,34 @@ import json
 import zlib
 from pathlib import Path
 
-import jax
-import numpy as np
 from flax import serialization
 
-from rlbr.buffer import DeviceMirror, ReplayBuffer
+from rlbr.buffer import ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
-from rlbr.pytrees import restore_pytree
 from rlbr.train.rundir import write_json
 
 FORMAT = 1
-
-
-def _dir(trainer) -> Path:
-    return trainer.dir / "checkpoint"
 
 
 def exists(run_dir: Path) -> bool:
     return (run_dir / "checkpoint" / "checkpoint.json").exists()
 
 
-def save(trainer) -> None:
-    d = _dir(trainer)
+def save(run_dir: Path, state: dict, buffer: ReplayBuffer) -> None:
+    """Write a run's checkpoint: `state` as the Trainer's state_dict gives it (its "loop" part,
+    plain JSON counters, goes into checkpoint.json; the rest, pytrees and arrays, into the state
+    file) and the buffer through its own incremental save."""
+    d = Path(run_dir) / "checkpoint"
     d.mkdir(parents=True, exist_ok=True)
-    previous = _read_meta(d)["generation"] if exists(trainer.dir) else 0
+    previous = _read_meta(d)["generation"] if exists(run_dir) else 0
     generation = previous + 1
-    buffer_save = trainer.buffer.save(d / "buffer")
-    state = {"agent": serialization.to_state_dict(jax.device_get(trainer.agent)),
-             "method": jax.device_get(trainer.method.state_dict()),
-             "bag_rates": trainer.method.bag_rates.state_dict()}
-    blob = serialization.msgpack_serialize(state)
+    buffer_save = buffer.save(d / "buffer")
+    blob = serialization.msgpack_serialize({k: v for k, v in state.items() if k != "loop"})
     state_file = f"state-{generation}.msgpack"
     write_atomic(d / state_file, blob)
-    meta = {
-        "format": FORMAT,
-        "generation": generation,
-        "buffer_save": buffer_save,
-        "state_file": state_file,
-        "state_crc32": zlib.crc32(blob),
-        "step": trainer.step,
-        "episode": trainer.episode,
-        "episode_start": trainer.episode_start,
-        "label_cursor": trainer.label_cursor,
-        "bag_cursor": trainer.bag_cursor,
-        "key": np.asarray(trainer.key).tolist(),
-        "explore_rng": trainer.explore_rng.bit_generator.state,
-        "wall_s": trainer.wall_s(),
-        "last_eval": trainer.last_eval,
-        "metrics": trainer.metrics,
-        "eval_csv_size": trainer.eval_log.size(),
-        "train_csv_size": trainer.train_log.size(),
-    }
+    meta = {"format": FORMAT, "generation": generation, "buffer_save": buffer_save,
+            "state_file": state_file, "state_crc32": zlib.crc32(blob), **state["loop"]}
     write_json(d / "checkpoint.json", meta)
     for old in d.glob("state-*.msgpack"):
         if old.name != state_file:
@@ -85,9 +63,10 @@ def _read_meta(d: Path) -> dict:
 
 
 def load(run_dir: Path, capacity: int | None = None) -> tuple[dict, dict, ReplayBuffer]:
-    """The verified checkpoint of a run directory: its metadata, state (agent and method state
-    dicts) and replay buffer (grown to `capacity` if that is larger, as an extended run's is);
-    for `restore` and for offline use (benchmarks, diagnostics)."""
+    """The verified checkpoint of a run directory: its metadata (the loop's counters among
+    them), state (agent and method state dicts) and replay buffer (grown to `capacity` if that
+    is larger, as an extended run's is); for `restore` and for offline use (benchmarks,
+    diagnostics)."""
     d = Path(run_dir) / "checkpoint"
     meta = _read_meta(d)
     try:
@@ -100,33 +79,8 @@ def load(run_dir: Path, capacity: int | None = None) -> tuple[dict, dict, Replay
     return meta, serialization.msgpack_restore(blob), buffer
 
 
-def restore(trainer) -> None:
-    """Load a verified checkpoint into `trainer`; on any fault nothing of the trainer changes."""
-    d = _dir(trainer)
-    meta, state, buffer = load(trainer.dir, trainer.buffer.capacity)
-    try:
-        agent = restore_pytree(trainer.agent, state["agent"])
-    except (KeyError, ValueError, TypeError) as e:
-        raise RlbrError(f"checkpoint {d}: agent state does not match this run's agent ({e})") from None
-    if (buffer.obs_dim, buffer.act_dim) != (trainer.buffer.obs_dim, trainer.buffer.act_dim):
-        raise RlbrError(f"checkpoint {d}: buffer shapes do not match this run's environment")
-
-    try:
-        trainer.method.load_state_dict(state["method"])
-    except (KeyError, ValueError, TypeError) as e:
-        raise RlbrError(f"checkpoint {d}: reward model state does not match this run's "
-                        f"{trainer.method.name} ({e})") from None
-    if "bag_rates" in state:  # absent from checkpoints written before --reward-norm existed
-        trainer.method.bag_rates.load_state_dict(state["bag_rates"])
-    trainer.agent = agent
-    trainer.buffer, trainer.mirror = buffer, DeviceMirror(buffer)
-    for name in ("step", "episode", "episode_start", "label_cursor", "bag_cursor", "last_eval"):
-        setattr(trainer, name, meta[name])
-    trainer.metrics = dict(meta["metrics"])
-    trainer.wall_before = meta["wall_s"]
-    trainer.key = jax.numpy.asarray(np.asarray(meta["key"], dtype=np.uint32))
-    trainer.explore_rng.bit_generator.state = meta["explore_rng"]
-    # The logs' rows after the checkpoint are written again by the resumed run (and TensorBoard's
-    # events are rebuilt from these files when the session starts).
-    trainer.eval_log.truncate(meta["eval_csv_size"])
-    trainer.train_log.truncate(meta["train_csv_size"])
+def restore(run_dir: Path, capacity: int) -> tuple[dict, ReplayBuffer]:
+    """The verified checkpoint as (state, buffer): `state` in the form the Trainer's state_dict
+    gives, for its load_state_dict."""
+    meta, state, buffer = load(run_dir, capacity)
+    return {**state, "loop": meta}, buffer

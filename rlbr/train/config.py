@@ -10,8 +10,9 @@ import types
 import typing
 
 from rlbr.agents.sac import SACConfig
+from rlbr.bags import BagSpec, parse_bag_reward, parse_bags
 from rlbr.errors import RlbrError
-from rlbr.methods import diaster, rbt, shaping
+from rlbr.methods import METHODS, Method, RunFacts, diaster, get_method, rbt, shaping
 from rlbr.methods.diaster import DiasterConfig
 from rlbr.methods.hc import HCConfig
 from rlbr.methods.lirpg import LIRPGConfig
@@ -181,9 +182,39 @@ def from_dict(cls, data: dict):
     return cls(**values)
 
 
+METHOD_SECTIONS = ("rrd", "diaster", "lrr", "rbt", "hc", "rnd", "shaping", "lirpg")
+"""The TrainConfig fields that hold one method's settings each (Method.section)."""
+
+
 def uses_section(method: str, section: str) -> bool:
-    """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none)."""
-    return section == "sac" or method == section or method.startswith(section + "-")
+    """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none).
+    A method not registered (yet) reads only `sac`."""
+    return section == "sac" or (method in METHODS and METHODS[method].section == section)
+
+
+def recorded(config: TrainConfig) -> dict:
+    """The config as spec.json records it: every run field, `sac`, and only the chosen method's
+    own section (the other methods' sections take no part in the run)."""
+    data = dataclasses.asdict(config)
+    return {k: v for k, v in data.items()
+            if k not in METHOD_SECTIONS or uses_section(config.method, k)}
+
+
+def run_facts(config: TrainConfig, spec: BagSpec | None = None) -> RunFacts:
+    """What a method reads of the run besides its section; `spec` is the parsed `config.bags`
+    where the caller holds it already."""
+    return RunFacts(seed=config.seed, bags=parse_bags(config.bags) if spec is None else spec,
+                    bag_reward=parse_bag_reward(config.bag_reward), sac=config.sac,
+                    reward_norm=config.reward_norm, update_every=config.update_every,
+                    updates_per_step=config.updates_per_step, buffer_size=config.buffer_size)
+
+
+def build_method(config: TrainConfig, obs_dim: int, act_dim: int,
+                 spec: BagSpec | None = None) -> Method:
+    """The run's method, built from its own config section and the run facts it reads."""
+    cls = get_method(config.method)
+    settings = getattr(config, cls.section) if cls.section else None
+    return cls(settings, run_facts(config, spec), obs_dim, act_dim)
 
 
 SAVED_BEFORE_FIELD = {"rbt": {"time_embedding": True, "readout_interval": 1,
@@ -272,9 +303,10 @@ def flat(data: dict, prefix: str = "") -> dict:
 def resumed_config(config: TrainConfig, saved: dict) -> TrainConfig:
     """The config a run resumes with: its saved one (`saved`, spec.json's), with this session's
     fields of NOT_RESULTS and its --steps where that is larger (the run is extended). Any other
-    field of `config` that differs from the saved run is refused, naming its flag."""
+    field of `config` that differs from the saved run is refused, naming its flag (the sections
+    of methods other than the run's are never read, and not compared)."""
     restored = from_saved(saved)
-    ours, theirs = flat(dataclasses.asdict(config)), flat(dataclasses.asdict(restored))
+    ours, theirs = flat(recorded(config)), flat(recorded(restored))  # other methods' sections: unused
     changed = [name for name, value in ours.items() if name not in NOT_RESULTS + ("steps",)
                and value != theirs[name]]
     if changed:

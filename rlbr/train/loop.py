@@ -20,20 +20,24 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from flax import serialization
 
-from rlbr.bags import parse_bag_reward, parse_bags
+from rlbr.bags import BagSpec, parse_bag_reward, parse_bags
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.envs import make_env
 from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
-from rlbr.methods import get_method, make_method
+from rlbr.pytrees import restore_pytree
+from rlbr.methods import get_method
 from rlbr.methods.diagnostics import episode_redistribution
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig, check_values, resumed_config
+from rlbr.train.config import TrainConfig, build_method, check_values, resumed_config
 from rlbr.train.rundir import (RESTARTED, CsvLog, ScalarLog, device, git_sha, run_path,
                                spec_record, start_over, write_json)
 
 EVAL_COLUMNS = ["env_step", "return_mean", "return_std", "returns"]
+LOOP_COUNTERS = ("step", "episode", "episode_start", "label_cursor", "bag_cursor", "last_eval")
+"""The Trainer's counters that a checkpoint saves as they are."""
 
 
 class Interrupted(Exception):
@@ -69,29 +73,32 @@ def check_bag_reward(bag_reward: str, method: str) -> None:
                         f"rewards and cannot learn from it (it accepts {names})")
 
 
-def validate(config: TrainConfig) -> None:
-    """Refuse bad input before anything is created on disk."""
+def validate(config: TrainConfig) -> BagSpec:
+    """Refuse bad input before anything is created on disk; returns the parsed bag spec."""
     get_method(config.method)
     check_values(config)
     check_reward_norm(config.reward_norm, config.method)
     check_bag_reward(config.bag_reward, config.method)
     if config.wandb and importlib.util.find_spec("wandb") is None:
         raise RlbrError("--wandb needs the wandb package: pip install 'rlbr[wandb]'")
-    make_env(config.env, bags=config.bags).close()  # unknown env ids, bad specs, discrete actions
+    spec = parse_bags(config.bags)
+    make_env(config.env, bags=spec).close()  # unknown env ids, discrete actions
+    return spec
 
 
 class Trainer:
-    def __init__(self, config: TrainConfig, directory: Path):
+    def __init__(self, config: TrainConfig, directory: Path, spec: BagSpec | None = None):
+        """`spec` is config.bags parsed, where the caller has parsed it already."""
         self.config, self.dir = config, directory
         c = config
-        self.spec = parse_bags(c.bags)
+        self.spec = parse_bags(c.bags) if spec is None else spec
         self.env = make_env(c.env, bags=self.spec, seed=c.seed, bag_reward=c.bag_reward)
         self.eval_envs = [make_env(c.env, bags="dense", seed=c.seed + 42) for _ in range(c.eval_episodes)]
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
         self.buffer = ReplayBuffer(min(c.buffer_size, c.steps), obs_dim, act_dim)
         self.mirror = DeviceMirror(self.buffer)
-        self.method = make_method(c, obs_dim, act_dim)
+        self.method = build_method(c, obs_dim, act_dim, self.spec)
         self.start_steps = c.start_steps if self.method.random_warmup else 0
         self.method.attach(self.buffer)
         key = jax.random.PRNGKey(c.seed)
@@ -118,7 +125,7 @@ class Trainer:
     # --- one session of the run ----------------------------------------------------------
     def run(self, resume: bool) -> dict:
         if resume and checkpoint.exists(self.dir):
-            checkpoint.restore(self)
+            self.load_state_dict(*checkpoint.restore(self.dir, self.buffer.capacity))
             self.method.attach(self.buffer)
             self._replay_current_episode()
         else:
@@ -256,9 +263,52 @@ class Trainer:
         return tqdm(total=self.config.steps, initial=self.step, disable=self.config.no_progress,
                     unit="step", dynamic_ncols=True, desc=f"{self.config.method} {self.config.env}")
 
+    # --- checkpointing ---------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything of the run but its replay buffer (which saves itself): the agent's and
+        the method's state, and under "loop" the loop's counters, keys and log sizes (JSON)."""
+        loop = {name: getattr(self, name) for name in LOOP_COUNTERS}
+        loop.update(key=np.asarray(self.key).tolist(), explore_rng=self.explore_rng.bit_generator.state,
+                    wall_s=self.wall_s(), metrics=self.metrics,
+                    eval_csv_size=self.eval_log.size(), train_csv_size=self.train_log.size())
+        return {"agent": serialization.to_state_dict(jax.device_get(self.agent)),
+                "method": jax.device_get(self.method.state_dict()),
+                "bag_rates": self.method.bag_rates.state_dict(), "loop": loop}
+
+    def load_state_dict(self, state: dict, buffer: ReplayBuffer) -> None:
+        """Continue from `state` (as state_dict gives it) and `buffer`; on a mismatch with this
+        run it raises RlbrError, and nothing of the trainer has changed."""
+        where = f"checkpoint {self.dir / 'checkpoint'}"
+        try:
+            agent = restore_pytree(self.agent, state["agent"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise RlbrError(f"{where}: agent state does not match this run's agent ({e})") from None
+        if (buffer.obs_dim, buffer.act_dim) != (self.buffer.obs_dim, self.buffer.act_dim):
+            raise RlbrError(f"{where}: buffer shapes do not match this run's environment")
+        try:
+            self.method.load_state_dict(state["method"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise RlbrError(f"{where}: reward model state does not match this run's "
+                            f"{self.method.name} ({e})") from None
+        if "bag_rates" in state:  # absent from checkpoints written before --reward-norm existed
+            self.method.bag_rates.load_state_dict(state["bag_rates"])
+        loop = state["loop"]
+        self.agent = agent
+        self.buffer, self.mirror = buffer, DeviceMirror(buffer)
+        for name in LOOP_COUNTERS:
+            setattr(self, name, loop[name])
+        self.metrics = dict(loop["metrics"])
+        self.wall_before = loop["wall_s"]
+        self.key = jax.numpy.asarray(np.asarray(loop["key"], dtype=np.uint32))
+        self.explore_rng.bit_generator.state = loop["explore_rng"]
+        # The logs' rows after the checkpoint are written again by the resumed run (and
+        # TensorBoard's events are rebuilt from these files when the session starts).
+        self.eval_log.truncate(loop["eval_csv_size"])
+        self.train_log.truncate(loop["train_csv_size"])
+
     def save_checkpoint(self) -> None:
         """The checkpoint, then the case-study data of its model (a diagnostic, not state)."""
-        checkpoint.save(self)
+        checkpoint.save(self.dir, self.state_dict(), self.buffer)
         self.next_checkpoint_s = time.perf_counter() + 60 * self.config.checkpoint_minutes
         redistribution = episode_redistribution(self.method, self.buffer)
         if redistribution is not None:
@@ -290,7 +340,7 @@ def train(config: TrainConfig) -> dict:
     differs (beyond those of config.NOT_RESULTS) is refused, and a larger --steps extends the run,
     which then ends where a run given that budget from the start ends. Without a checkpoint it
     starts over: its logs are cleared, and it says so."""
-    validate(config)
+    spec = validate(config)
     directory = run_path(config.out, config.env, config.bags, config.method, config.seed)
     spec_file, summary_file = directory / "spec.json", directory / "summary.json"
     extend = False
@@ -324,4 +374,4 @@ def train(config: TrainConfig) -> dict:
         write_json(spec_file, record)
         summary_file.unlink(missing_ok=True)
     print(f"rlbr: {directory} on device {device()}", flush=True)
-    return Trainer(config, directory).run(resume=config.resume)
+    return Trainer(config, directory, spec).run(resume=config.resume)

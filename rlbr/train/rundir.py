@@ -10,7 +10,6 @@ files back to the checkpoint it restores, so every log holds each row once.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import os
 import platform
@@ -21,6 +20,7 @@ from importlib import metadata
 from pathlib import Path
 
 from rlbr.fileio import write_atomic
+from rlbr.train.config import recorded
 
 PACKAGES = ("rlbr", "jax", "jaxlib", "flax", "optax", "numpy", "gymnasium", "mujoco", "dm_control")
 
@@ -92,7 +92,7 @@ def spec_record(config) -> dict:
     import jax
 
     return {
-        "config": dataclasses.asdict(config),
+        "config": recorded(config),
         "versions": versions(),
         "git_sha": git_sha(),
         "device": str(jax.devices()[0]),
@@ -183,4 +183,4 @@ def _wandb_run(directory: Path, config):
         raise RlbrError("--wandb needs the wandb package: pip install 'rlbr[wandb]'") from None
     name = "/".join(directory.parts[-4:])
     return wandb.init(project=os.environ.get("WANDB_PROJECT", "rlbr"), group=name, name=name,
-                      dir=str(directory), config=dataclasses.asdict(config), reinit="create_new")
+                      dir=str(directory), config=recorded(config), reinit="create_new")
