@@ -25,9 +25,8 @@ import time
 import numpy as np
 
 import rlbr.offline as offline
-from rlbr.experiments.sweep import with_assignment
 from rlbr.methods.diagnostics import pearson
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, with_assignment
 
 
 def generate(total: int, random_share: float, seed: int, obs_dim: int = 11,

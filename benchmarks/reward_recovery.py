@@ -30,10 +30,9 @@ import numpy as np
 
 import rlbr.offline as offline
 from rlbr.buffer import ReplayBuffer
-from rlbr.experiments.sweep import with_assignment
 from rlbr.methods.diagnostics import complete_episodes, recovery
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, with_assignment
 
 RBT_VARIANTS = ("rbt", "rbt-nobidir", "rbt-nostate", "rbt-none")
 

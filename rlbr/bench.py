@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from rlbr.agents.sac import SACConfig
-from rlbr.train.config import TrainConfig
+from rlbr.train.config import TrainConfig, with_assignment
 from rlbr.train.rundir import device
 
 
@@ -47,8 +47,6 @@ class BenchConfig:
 def train_config(bc: BenchConfig, method: str) -> TrainConfig:
     """The timed run's config: a long run of `method`, with no eval, log or checkpoint inside
     the blocks, and `bc.overrides` applied."""
-    from rlbr.experiments.sweep import with_assignment
-
     config = TrainConfig(env=bc.env, bags=bc.bags, method=method, steps=10**9,
                          start_steps=bc.warmup, no_progress=True, eval_every=10**9,
                          log_every=10**9, checkpoint_every=10**9, checkpoint_minutes=1e9)

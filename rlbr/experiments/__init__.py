@@ -1,2 +1,2 @@
-"""Experiments at scale: sweep grids and their executors (sweep.py), report tables (report.py) and
+"""Experiments at scale: sweep grids and their executors (sweep/), report tables (report.py) and
 figures (plots.py)."""

@@ -108,7 +108,7 @@ def write_minari(name: str, data: LoggedData, reward: np.ndarray, method: str) -
 
 
 def cmd_redistribute(args: list[str]) -> int:
-    from rlbr.experiments.sweep import with_assignment
+    from rlbr.train.config import with_assignment
 
     opts = parser().parse_args(args)
     if opts.method not in offline_methods():

@@ -9,6 +9,8 @@ import math
 import types
 import typing
 
+import yaml
+
 from rlbr.agents.sac import SACConfig
 from rlbr.errors import RlbrError
 from rlbr.methods import diaster, rbt, shaping
@@ -179,6 +181,30 @@ def from_dict(cls, data: dict):
         except RlbrError as e:
             raise RlbrError(f"{key}: {e}") from None
     return cls(**values)
+
+
+def with_field(obj, dotted: str, value):
+    """A copy of the config dataclass `obj` with the (dotted, nested) field set to `value`."""
+    head, _, rest = dotted.partition(".")
+    names = [f.name for f in dataclasses.fields(obj)]
+    if head not in names:
+        raise RlbrError(f"unknown field {head!r} of {type(obj).__name__} (fields: {', '.join(names)})")
+    current = getattr(obj, head)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise RlbrError(f"{head!r} is a single value, it has no field {rest!r}")
+        return dataclasses.replace(obj, **{head: with_field(current, rest, value)})
+    if dataclasses.is_dataclass(current):
+        raise RlbrError(f"{head!r} is a group of settings: set its fields, e.g. {head}.NAME: VALUE")
+    return dataclasses.replace(obj, **{head: coerce(value, typing.get_type_hints(type(obj))[head])})
+
+
+def with_assignment(obj, item: str):
+    """`with_field` from a command-line "FIELD=VALUE", the value read as YAML (as in a spec)."""
+    dotted, sep, value = item.partition("=")
+    if not sep:
+        raise RlbrError(f"expected FIELD=VALUE, got {item!r}")
+    return with_field(obj, dotted, yaml.safe_load(value))
 
 
 def uses_section(method: str, section: str) -> bool:
