@@ -116,16 +116,25 @@ def test_wandb_offline_logs_what_the_csv_files_hold(tmp_path, monkeypatch):
     assert list((directory / "wandb").glob("offline-run-*"))  # the run W&B can sync later
 
 
-def test_dmc_prints_no_known_warning_and_other_warnings_still_show(caplog):
+def test_dmc_prints_no_known_warning_and_other_warnings_still_show(caplog, capsys):
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
-    code = "import rlbr; e = rlbr.make_env('dmc:cheetah-run'); e.reset(seed=0); print('built')"
+    code = ("import rlbr; e = rlbr.make_env('dmc:cheetah-run'); e.reset(seed=0); "
+            "rlbr.make_env('HalfCheetah-v5').close(); print('built')")  # its model warns too
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           timeout=120, cwd=REPO)
     assert done.returncode == 0 and "built" in done.stdout, done.stderr
-    assert "settotalmass" not in done.stderr and "DISPLAY" not in done.stderr, done.stderr
-    from rlbr.envs.dmc import _quiet_known_warnings
+    output = done.stdout + done.stderr
+    assert "settotalmass" not in output and "DISPLAY" not in output, output
+    import mujoco
 
-    with caplog.at_level(logging.WARNING, logger="absl"), _quiet_known_warnings():
+    from rlbr.envs.quiet import known_warnings_dropped
+
+    with caplog.at_level(logging.WARNING, logger="absl"), known_warnings_dropped():
         logging.getLogger("absl").warning("compiler attribute 'settotalmass' is deprecated and ...")
         logging.getLogger("absl").warning("another warning")
+        hook = mujoco.get_mju_user_warning()
+        hook("compiler attribute 'settotalmass' is deprecated and ...")
+        hook("another MuJoCo warning")
+    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
+    assert capsys.readouterr().err == "WARNING: another MuJoCo warning\n"
     assert [r.getMessage() for r in caplog.records] == ["another warning"]

@@ -7,6 +7,7 @@ import numpy as np
 from gymnasium.wrappers import FlattenObservation, RescaleAction
 
 from rlbr.bags import BagReward, BagSpec, parse_bag_reward, parse_bags
+from rlbr.envs.quiet import known_warnings_dropped
 from rlbr.envs.wrappers import BaggedReward, Float32Observation
 from rlbr.errors import RlbrError
 
@@ -17,7 +18,8 @@ def _make_gym(env_id: str, render_mode: str | None) -> gym.Env:
     # render_mode is passed only when asked for: gym.make hands even None to the env's constructor
     kwargs = {} if render_mode is None else {"render_mode": render_mode}
     try:
-        env = gym.make(env_id, **kwargs)
+        with known_warnings_dropped():
+            env = gym.make(env_id, **kwargs)
     except gym.error.UnregisteredEnv as e:
         raise RlbrError(
             f"unknown environment {env_id!r} ({e}); give a registered Gymnasium id or dmc:DOMAIN-TASK"

@@ -6,14 +6,13 @@ actions live in [-1, 1] and every episode lasts 1000 steps unless the task itsel
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import warnings
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.registration import EnvSpec
 
+from rlbr.envs.quiet import known_warnings_dropped
 from rlbr.errors import RlbrError
 
 with warnings.catch_warnings():
@@ -23,26 +22,6 @@ with warnings.catch_warnings():
     from dm_control import suite
 
 EPISODE_STEPS = 1000
-KNOWN_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
-"""MuJoCo's warnings on the suite's own model files (dm_control logs them through absl): they
-are dm_control's to fix, and a user can do nothing about them."""
-
-
-class _DropKnown(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not any(text in record.getMessage() for text in KNOWN_WARNINGS)
-
-
-@contextlib.contextmanager
-def _quiet_known_warnings():
-    """KNOWN_WARNINGS dropped from absl's log while a suite model compiles; any other warning
-    still shows."""
-    logger, known = logging.getLogger("absl"), _DropKnown()
-    logger.addFilter(known)
-    try:
-        yield
-    finally:
-        logger.removeFilter(known)
 
 
 def check_task(domain: str, task: str) -> None:
@@ -72,7 +51,7 @@ class DMCEnv(gym.Env):
         check_task(domain, task)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise RlbrError(f"DMC tasks render only as 'rgb_array', got render_mode={render_mode!r}")
-        with _quiet_known_warnings():
+        with known_warnings_dropped():
             self._env = suite.load(domain, task,
                                    task_kwargs={"random": seed, "time_limit": float("inf")})
         self._random = self._env.task.random

@@ -18,7 +18,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from rlbr.train.config import NOT_RESULTS, TrainConfig
+from rlbr.train.config import NOT_RESULTS, TrainConfig, recorded
 from rlbr.train.rundir import run_path
 
 SCALED = ("steps", "start_steps", "checkpoint_every", "log_every", "eval_every")
@@ -26,9 +26,10 @@ MAX_SCALED_EVALS = 20
 
 
 def identity(config: TrainConfig) -> dict:
-    """What makes a run this run: its resolved config without the fields that change only where
-    and how it is shown and saved (config.NOT_RESULTS, e.g. its checkpoint cadence), as JSON."""
-    data = json.loads(json.dumps(dataclasses.asdict(config)))
+    """What makes a run this run: its resolved config as spec.json records it (config.recorded:
+    no other method's section) without the fields that change only where and how it is shown
+    and saved (config.NOT_RESULTS, e.g. its checkpoint cadence), as JSON."""
+    data = json.loads(json.dumps(recorded(config)))
     return {k: v for k, v in data.items() if k not in NOT_RESULTS}
 
 
