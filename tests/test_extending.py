@@ -18,8 +18,7 @@ import pytest
 
 from rlbr.buffer import ReplayBuffer
 from rlbr.cli import main
-from rlbr.methods import METHODS
-from rlbr.train.config import TrainConfig
+from rlbr.methods import METHODS, RunFacts
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, scalars
 from test_train import TINY_FLAGS, run_dir, tiny
@@ -65,7 +64,7 @@ def test_the_example_method_gives_each_bag_its_reward_on_its_last_half(monkeypat
     for start, end, reward in bags:
         buffer.add_bag(start, end, reward)
     buffer.mark_settled(12)
-    LastHalf(TrainConfig(), 1, 1).label(buffer, buffer.bags(), 0, 12)
+    LastHalf(None, RunFacts(), 1, 1).label(buffer, buffer.bags(), 0, 12)
     expected = [0, 0, 5 / 3, 5 / 3, 5 / 3, -2, 0, 0, 0, 1, 1, 1]
     np.testing.assert_allclose(buffer.reward[:12], expected, rtol=1e-6)
     for start, end, reward in bags:  # every bag's labels sum to its reward

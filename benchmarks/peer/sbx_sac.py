@@ -124,8 +124,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{name} must be at least 1, got {value}")
     if min(args.seeds) < 0:
         parser.error(f"--seeds must be >= 0, got {min(args.seeds)}")
-    for env_id in args.env:
-        for seed in args.seeds:
+    for seed in args.seeds:  # seed by seed: an interrupted campaign has every task's first seeds
+        for env_id in args.env:
             train(env_id, seed, args.steps, args.eval_every, args.eval_episodes, args.out)
     return 0
 
