@@ -349,7 +349,7 @@ def test_save_load_round_trip_and_incremental(tmp_path):
 
 
 def test_crash_before_manifest_leaves_previous_save(tmp_path, monkeypatch):
-    import rlbr.buffer as module
+    from rlbr.buffer import persist
 
     buf = fill(ReplayBuffer(100, OBS, ACT), [30, 30], "fixed:7")
     buf.save(tmp_path, block_size=8)
@@ -359,7 +359,7 @@ def test_crash_before_manifest_leaves_previous_save(tmp_path, monkeypatch):
     def crash(*args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(module, "_write_manifest", crash)
+    monkeypatch.setattr(persist, "_write_manifest", crash)
     with pytest.raises(KeyboardInterrupt):
         buf.save(tmp_path, block_size=8)
     assert_same(saved, ReplayBuffer.load(tmp_path))
