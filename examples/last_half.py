@@ -7,7 +7,8 @@ the method named after it. `last-half` gives each bag's reward R(B) in equal sha
 half of the bag's steps and nothing to its first half, so each bag's labels still sum to R(B);
 SAC trains on the labels. A method with a learned reward model also overrides `update` (train it,
 relabel), `state_dict`/`load_state_dict` (so that checkpoints hold it) and, if it needs one, a
-section of its own in the config; see rlbr/methods/base.py and rlbr/methods/rrd.py.
+section of its own in the config; see rlbr/methods/base.py, rlbr/methods/rrd.py and
+rlbr/methods/onthefly.py.
 """
 
 from rlbr.methods import Method, register

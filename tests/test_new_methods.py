@@ -17,7 +17,7 @@ from rlbr.buffer import ReplayBuffer
 from rlbr.cli import main
 from rlbr.methods import METHODS
 from rlbr.methods import diaster as dia
-from rlbr.methods import lrr, rrd
+from rlbr.methods import lrr, onthefly, rrd
 from rlbr.train.config import TrainConfig, build_method
 from resume_check import assert_resumes_exactly
 
@@ -247,7 +247,7 @@ def test_diaster_learns_the_uniform_reward_of_constant_bags(aggregate):
     buffer = constant_buffer(bag_reward=aggregate)
     rng = np.random.default_rng(0)
     for _ in range(5):
-        method.fit(buffer, rrd.settled_bags(buffer), rng)
+        method.fit(buffer, onthefly.settled_bags(buffer), rng)
     predicted = method.predict(buffer, 0, buffer.total)
     np.testing.assert_allclose(predicted, 0.5, atol=0.02)  # κ·ρ/n back in step units
 
@@ -328,8 +328,8 @@ def test_mean_labels_are_sum_labels_times_the_bag_length():
     as_sum = constant_buffer(spec=spec, bag_reward="sum", reward=0.3)
     as_mean = constant_buffer(spec=spec, bag_reward="mean", reward=0.3)
     pick = np.arange(len(as_sum.bags().id))
-    a = rrd.whole_bags(as_sum, as_sum.bags(), pick, (len(pick),))
-    b = rrd.whole_bags(as_mean, as_mean.bags(), pick, (len(pick),), parse_bag_reward("mean"))
+    a = onthefly.whole_bags(as_sum, as_sum.bags(), pick, (len(pick),))
+    b = onthefly.whole_bags(as_mean, as_mean.bags(), pick, (len(pick),), parse_bag_reward("mean"))
     np.testing.assert_allclose(a["label"], b["label"], rtol=1e-6)
     np.testing.assert_array_equal(a["weight"], b["weight"])
     rng_a, rng_b = np.random.default_rng(0), np.random.default_rng(0)
@@ -343,7 +343,7 @@ def test_lrr_learns_the_uniform_reward_of_constant_bags_and_reports_a_std():
     config = TrainConfig(method="lrr", lrr=lrr.LRRConfig(hidden_dims=(32,), lr=3e-3))
     method = build_method(config, 3, 1)
     buffer = constant_buffer()
-    method.fit(buffer, rrd.settled_bags(buffer), np.random.default_rng(0), 400)
+    method.fit(buffer, onthefly.settled_bags(buffer), np.random.default_rng(0), 400)
     mean, std = method.predict(buffer, 0, buffer.total), method.predict_std(buffer, 0, buffer.total)
     np.testing.assert_allclose(mean, 0.5, atol=0.02)
     assert std.shape == mean.shape and np.all(std > 0)

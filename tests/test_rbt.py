@@ -17,6 +17,7 @@ from rlbr.buffer import ReplayBuffer
 from rlbr.errors import RlbrError
 from rlbr.methods import rbt
 from rlbr.methods.rbt import RBT, RBTConfig, RBTNoBidir, RBTNone, RBTNoState
+from rlbr.methods.rbt import windows as rbt_windows
 
 OBS, ACT, W = 4, 2, 20
 TINY = RBTConfig(layers=1, width=32, heads=2, mlp_ratio=2, dropout=0.0, lr=1e-2, warmup_steps=50,
@@ -403,7 +404,9 @@ def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkey
     written, calls = [], []  # calls: the mask of each predict call
     write, predict = buf.write_rewards, rbt.predict
     monkeypatch.setattr(buf, "write_rewards", lambda idx, v: (written.append(idx), write(idx, v)))
-    monkeypatch.setattr(rbt, "predict", lambda *a: (calls.append(a[1]["mask"]), predict(*a))[1])
+    # patched where relabel's predict_windows looks it up
+    monkeypatch.setattr(rbt_windows, "predict",
+                        lambda *a: (calls.append(a[1]["mask"]), predict(*a))[1])
     n = rbt.relabel(method.learner, buf, buf.oldest, buf.settled, W, batch=8)
     windows, _ = buf.tile_windows(buf.oldest, buf.settled, W)
     idx = np.concatenate(written)

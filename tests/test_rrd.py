@@ -16,7 +16,7 @@ from rlbr.agents import sac
 from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.errors import RlbrError
-from rlbr.methods import diagnostics, rrd
+from rlbr.methods import diagnostics, onthefly, rrd
 from rlbr.methods.rrd import RRD, RRDConfig
 
 OBS, ACT = 4, 2
@@ -93,7 +93,7 @@ def hand_buffer():
 @pytest.mark.parametrize("length_weighted", [True, False])
 def test_sample_bags_draws_settled_bags_and_steps_inside_them(length_weighted):
     buf = hand_buffer()
-    table = rrd.settled_bags(buf)
+    table = onthefly.settled_bags(buf)
     assert list(table.start) == [0, 3, 8, 16]  # [20, 29] ends after settled: never a target
     k, n = 4, 8000
     batch = rrd.sample_bags(buf, table, np.random.default_rng(0), (n // 4, 4), k, length_weighted)
@@ -124,10 +124,10 @@ def test_loss_reads_only_bag_rewards():
     hidden = copy.deepcopy(buf)
     hidden.step_reward[:] = np.random.default_rng(1).normal(size=buf.capacity) * 100
     scaled = fill(episodes=10, bag_scale=2.0)
-    table = rrd.settled_bags(buf)
+    table = onthefly.settled_bags(buf)
     batch = rrd.sample_bags(buf, table, np.random.default_rng(0), (4,), 8, True)
-    again = rrd.sample_bags(hidden, rrd.settled_bags(hidden), np.random.default_rng(0), (4,), 8,
-                            True)
+    again = rrd.sample_bags(hidden, onthefly.settled_bags(hidden), np.random.default_rng(0), (4,),
+                            8, True)
     assert leaves_equal(batch, again)
     learner = make().learner
     grad = jax.grad(lambda p, b: rrd.loss_fn(p, learner, b)[0])
@@ -157,10 +157,12 @@ def test_bias_correction_follows_the_formula():
 
     # The same through the network, on sampled bags of a real buffer.
     buf = fill(episodes=4)
-    batch = rrd.sample_bags(buf, rrd.settled_bags(buf), np.random.default_rng(0), (6,), 8, True)
+    batch = rrd.sample_bags(buf, onthefly.settled_bags(buf), np.random.default_rng(0), (6,), 8,
+                            True)
     plain = make().learner
     corrected = plain.replace(config=dataclasses.replace(TINY, bias_correction=True))
-    r = np.asarray(rrd.predict(plain, batch["obs"], batch["action"], batch["next_obs"]), np.float64)
+    r = np.asarray(onthefly.predict(plain, batch["obs"], batch["action"], batch["next_obs"]),
+                   np.float64)
     expected = np.mean((r.mean(-1) - batch["target"]) ** 2)
     expected_corrected = expected - np.mean(batch["var_coef"] * r.var(-1, ddof=1) / 8)
     assert float(rrd.loss_fn(plain.params, plain, batch)[0]) == pytest.approx(expected, rel=1e-5)
@@ -184,8 +186,8 @@ def test_learns_a_linear_reward():
     assert int(method.learner.step) == 4000
     idx = np.arange(buf.oldest, buf.settled)
     truth = buf.step_reward[buf.rows(idx)]
-    table = rrd.settled_bags(buf)
-    result = diagnostics.recovery(rrd.predict_steps(method.learner, buf, idx), truth, table,
+    table = onthefly.settled_bags(buf)
+    result = diagnostics.recovery(onthefly.predict_steps(method.learner, buf, idx), truth, table,
                                   buf.oldest)
     length = table.end - table.start + 1
     uniform = np.repeat(table.reward / length, length)
@@ -210,8 +212,9 @@ def test_schedule_steps_and_diagnostics():
     assert set(first) == {"rrd_loss", *diagnostics.RECOVERY_METRICS}
     # The diagnostic scores the latest recovery_steps = 1000 settled steps.
     idx = np.arange(buf.settled - 1000, buf.settled)
-    expected = diagnostics.recovery(rrd.predict_steps(method.learner, buf, idx),
-                                    buf.step_reward[buf.rows(idx)], rrd.settled_bags(buf), idx[0])
+    expected = diagnostics.recovery(onthefly.predict_steps(method.learner, buf, idx),
+                                    buf.step_reward[buf.rows(idx)], onthefly.settled_bags(buf),
+                                    idx[0])
     assert first["recovery_pearson"] == pytest.approx(expected["recovery_pearson"])
     assert first["recovery_bag_error"] == pytest.approx(expected["recovery_bag_error"])
     second = method.update(buf, key(2), env_step=100 + 999)  # diagnostic not yet due
@@ -235,7 +238,7 @@ def test_sac_trains_on_r_hat_on_the_fly():
     agent = sac.SAC.create(key(1), OBS, ACT, SMALL_SAC)
     ours, metrics = method.update_agent(agent, mirror, buf, 20)
     idx = np.arange(buf.capacity)
-    r_hat = rrd.predict_steps(method.learner, buf, idx)
+    r_hat = onthefly.predict_steps(method.learner, buf, idx)
     relabelled = dict(mirror.arrays, reward=jnp.asarray(r_hat))
     reference, ref_metrics = sac.update(agent, relabelled, mirror.oldest, mirror.settled,
                                         mirror.capacity, 20)
@@ -260,7 +263,7 @@ def test_bag_rate_norm_maps_r_hat_as_sac_samples_it():
     mirror = DeviceMirror(buf)
     agent = sac.SAC.create(key(1), OBS, ACT, SMALL_SAC)
     ours, _ = method.update_agent(agent, mirror, buf, 20)
-    r_hat = rrd.predict_steps(method.learner, buf, np.arange(buf.capacity))
+    r_hat = onthefly.predict_steps(method.learner, buf, np.arange(buf.capacity))
     mapped = dict(mirror.arrays, reward=jnp.asarray(scale * r_hat + shift, jnp.float32))
     reference, _ = sac.update(agent, mapped, mirror.oldest, mirror.settled, mirror.capacity, 20)
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference)):

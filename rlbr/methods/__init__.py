@@ -1,4 +1,5 @@
-"""Reward-redistribution methods, one module each behind the `Method` interface (base.py).
+"""Reward-redistribution methods, one module or package each behind the `Method` interface
+(base.py); onthefly.py holds what rrd, lrr and diaster share (a reward model SAC reads on the fly).
 
 | name      | module    | what SAC trains on                                   |
 |-----------|-----------|------------------------------------------------------|
@@ -10,9 +11,9 @@
 | rrd-unbiased | rrd.py | the same with the bias-corrected (unbiased) loss     |
 | diaster   | diaster.py | r̂(s, a) regressed on differences of a GRU sub-trajectory return |
 | lrr       | lrr.py    | μ(s, a) of per-step Gaussians fitted by bag likelihood |
-| rbt       | rbt.py    | r̂(s_t, a_t) of the Reward Bag Transformer            |
-| rbt-nobidir, rbt-nostate, rbt-none | rbt.py | the RBT ablations               |
-| hc        | hc.py     | R(B) at the bag end; critic H(interval so far) + C   |
+| rbt       | rbt/      | r̂(s_t, a_t) of the Reward Bag Transformer            |
+| rbt-nobidir, rbt-nostate, rbt-none | rbt/ | the RBT ablations               |
+| hc        | hc/       | R(B) at the bag end; critic H(interval so far) + C   |
 | rnd       | rnd.py    | R(B) at the bag end + a normalised RND bonus         |
 | lirpg     | lirpg.py  | not SAC: PPO on a learned r_in(s, a) (meta-gradient from R(B) at the bag end) |
 | shaping   | shaping.py | R(B) at the bag end + z(s, a)·R(B)/|B|, z learnt by MGL (our BiPaRS variant) |

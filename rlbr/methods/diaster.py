@@ -44,7 +44,7 @@ from flax import struct
 from rlbr.agents import sac
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.methods.diagnostics import RECOVERY_METRICS
-from rlbr.methods.rrd import OnTheFlyReward, pick_bags, whole_bags
+from rlbr.methods.onthefly import OnTheFlyReward, pick_bags, whole_bags
 
 MIN_WEIGHT = 1e-3
 """Steps whose aggregate weight is below this get no φ target (their d_t would blow up)."""

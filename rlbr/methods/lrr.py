@@ -41,7 +41,8 @@ import optax
 from rlbr.agents import sac
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.methods.diagnostics import RECOVERY_METRICS
-from rlbr.methods.rrd import OnTheFlyReward, RRDLearner, pick_bags, whole_bags
+from rlbr.methods.onthefly import OnTheFlyReward, pick_bags, whole_bags
+from rlbr.methods.rrd import RRDLearner
 
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
