@@ -56,7 +56,7 @@ class RewardBagTransformer(nn.Module):
     """Per-step rewards r̂ (B, W) and next-state predictions ŝ (B, W, obs_dim) (None without the
     state head) for windows of obs (B, W, obs_dim), action (B, W, act_dim), episode timestep
     (B, W), real-step mask (B, W) and optional segment ids (B, W): steps attend only to real
-    steps of their own segment (several windows packed in one row, rlbr.buffer.pack_windows).
+    steps of their own segment (several windows packed in one row, rlbr.buffer.windows.pack_windows).
 
     bidirectional: r̂_t = Σ_l softmax_l(q_t·k_l / sqrt(d)) v_l over the real steps of the window
     (the paper's layer and scale); otherwise r̂_t = MLP(h_t) (the "w/o bidirectional" ablation).

@@ -101,9 +101,9 @@ class RBTConfig:
     """The learning rate the cosine decay of `decay_steps` ends at (unused when it is None)."""
     pack: bool | None = False
     """Lay training windows end to end, several to a row of W steps (ours;
-    rlbr.buffer.pack_windows), so that short windows do not leave most of a row as padding: with
-    whole-episode bags of episodes much shorter than the longest, a few packed rows hold the bags
-    of many (benchmarks/results/rbt-ablations/). False (the default of training runs): windows
+    rlbr.buffer.windows.pack_windows), so that short windows do not leave most of a row as
+    padding: with whole-episode bags of episodes much shorter than the longest, a few packed rows
+    hold the bags of many (benchmarks/results/rbt-ablations/). False (the default of training runs): windows
     alone. True: `batch_size` packed rows a step. None (the default of rlbr.offline): chosen at
     each fit, packing only when it pays, when windows alone would be less than `PACK_BELOW` real
     steps (buffer.window_fill; episodes much shorter than W, as in logged data of
