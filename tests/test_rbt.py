@@ -15,7 +15,7 @@ from flax import serialization
 from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import ReplayBuffer
 from rlbr.errors import RlbrError
-from rlbr.methods import rbt
+from rlbr.methods import RunFacts, rbt
 from rlbr.methods.rbt import RBT, RBTConfig, RBTNoBidir, RBTNone, RBTNoState
 from rlbr.methods.rbt import windows as rbt_windows
 
@@ -23,16 +23,6 @@ OBS, ACT, W = 4, 2, 20
 TINY = RBTConfig(layers=1, width=32, heads=2, mlp_ratio=2, dropout=0.0, lr=1e-2, warmup_steps=50,
                  batch_size=16, min_window=W, pretrain_steps=200, train_steps=200, train_every=100,
                  refresh_steps=2000, relabel_batch=8)
-
-
-@dataclasses.dataclass(frozen=True)
-class Config:
-    """The fields of TrainConfig that RBT reads."""
-
-    bags: str = "fixed:5"
-    seed: int = 0
-    rbt: RBTConfig = TINY
-    reward_norm: str = "none"
 
 
 def true_reward(obs, action):
@@ -59,7 +49,7 @@ def fill(buf, episodes, length, spec="fixed:5", seed=0):
 
 
 def make(cls=RBT, bags="fixed:5", seed=0, config=TINY):
-    return cls(Config(bags=bags, seed=seed, rbt=config), OBS, ACT)
+    return cls(config, RunFacts(seed=seed, bags=parse_bags(bags)), OBS, ACT)
 
 
 @jax.jit

@@ -16,7 +16,7 @@ from rlbr.agents import sac
 from rlbr.bags import BagCutter, parse_bags
 from rlbr.buffer import DeviceMirror, ReplayBuffer
 from rlbr.errors import RlbrError
-from rlbr.methods import diagnostics, onthefly, rrd
+from rlbr.methods import RunFacts, diagnostics, onthefly, rrd
 from rlbr.methods.rrd import RRD, RRDConfig
 
 OBS, ACT = 4, 2
@@ -26,19 +26,10 @@ SMALL_SAC = sac.SACConfig(hidden_dims=(32, 32), batch_size=64)
 WEIGHTS = np.array([1.0, -0.5, 0.3, 0.0])
 
 
-@dataclasses.dataclass(frozen=True)
-class Config:
-    """The fields of TrainConfig that RRD reads."""
-
-    seed: int = 0
-    update_every: int = 50
-    updates_per_step: float = 1.0
-    rrd: RRDConfig = TINY
-    reward_norm: str = "none"
-
-
 def make(seed=0, update_every=50, updates_per_step=1.0, config=TINY, reward_norm="none"):
-    return RRD(Config(seed, update_every, updates_per_step, config, reward_norm), OBS, ACT)
+    run = RunFacts(seed=seed, update_every=update_every, updates_per_step=updates_per_step,
+                   reward_norm=reward_norm)
+    return RRD(config, run, OBS, ACT)
 
 
 def fill(episodes=40, length=50, spec="fixed:10", bag_scale=1.0, seed=0):
