@@ -5,7 +5,6 @@ own, the extras for a GPU and for Weights & Biases (offline), and quiet DeepMind
 from __future__ import annotations
 
 import importlib.util
-import logging
 import os
 import re
 import subprocess
@@ -115,7 +114,7 @@ def test_wandb_offline_logs_what_the_csv_files_hold(tmp_path, monkeypatch):
     assert list((directory / "wandb").glob("offline-run-*"))  # the run W&B can sync later
 
 
-def test_dmc_prints_no_known_warning_and_other_warnings_still_show(caplog, capsys):
+def test_dmc_prints_no_known_warning_and_other_warnings_still_show():
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
     code = ("import rlbr; e = rlbr.make_env('dmc:cheetah-run'); e.reset(seed=0); "
             "rlbr.make_env('HalfCheetah-v5').close(); print('built')")  # its model warns too
@@ -124,16 +123,31 @@ def test_dmc_prints_no_known_warning_and_other_warnings_still_show(caplog, capsy
     assert done.returncode == 0 and "built" in done.stdout, done.stderr
     output = done.stdout + done.stderr
     assert "settotalmass" not in output and "DISPLAY" not in output, output
-    import mujoco
+    # In fresh processes (an earlier dm_control import in this one replaces MuJoCo's handler):
+    # with MuJoCo's own print handler, and with the C callback dm_control installs.
+    for setup, handler in (("", "print"), ("import dm_control.suite; ", "callback")):
+        done = subprocess.run([sys.executable, "-c", setup + QUIET_CHECK], capture_output=True,
+                              text=True, env=env, timeout=120, cwd=REPO)
+        assert done.returncode == 0, done.stderr
+        assert "settotalmass" not in done.stdout + done.stderr
+        assert "restored True" in done.stdout
+        assert "another warning" in done.stdout + done.stderr  # absl's log (or dm_control's)
+        assert "another MuJoCo warning" in done.stdout + done.stderr, handler
+        if handler == "print":
+            assert done.stderr == "WARNING: another MuJoCo warning\n"
 
-    from rlbr.envs.quiet import known_warnings_dropped
 
-    with caplog.at_level(logging.WARNING, logger="absl"), known_warnings_dropped():
-        logging.getLogger("absl").warning("compiler attribute 'settotalmass' is deprecated and ...")
-        logging.getLogger("absl").warning("another warning")
-        hook = mujoco.get_mju_user_warning()
-        hook("compiler attribute 'settotalmass' is deprecated and ...")
-        hook("another MuJoCo warning")
-    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
-    assert capsys.readouterr().err == "WARNING: another MuJoCo warning\n"
-    assert [r.getMessage() for r in caplog.records] == ["another warning"]
+QUIET_CHECK = """
+import logging, sys, mujoco
+from rlbr.envs.quiet import known_warnings_dropped
+logging.basicConfig(stream=sys.stdout, format="absl: %(message)s")
+before = mujoco.get_mju_user_warning()
+with known_warnings_dropped():
+    logging.getLogger("absl").warning("compiler attribute 'settotalmass' is deprecated and ...")
+    logging.getLogger("absl").warning("another warning")
+    hook = mujoco.get_mju_user_warning()
+    hook("compiler attribute 'settotalmass' is deprecated and ...")
+    hook("another MuJoCo warning")
+after = mujoco.get_mju_user_warning()
+print("restored", after is None if before is None else after is not None)
+"""

@@ -5,6 +5,7 @@ authors' to fix, and a user can do nothing about them. Any other warning still s
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import sys
 
@@ -32,7 +33,10 @@ def known_warnings_dropped():
         if known(message):
             return
         if previous is not None:
-            previous(message)
+            try:
+                previous(message)
+            except ctypes.ArgumentError:  # a C callback (dm_control sets one) reads bytes
+                previous(message.encode())
         else:
             print(f"WARNING: {message}", file=sys.stderr)
 
