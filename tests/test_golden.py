@@ -5,10 +5,16 @@ refactors that promise to change no behaviour.
 XLA's CPU arithmetic depends on its thread count, the library versions and the CPU it compiles
 for (its instruction sets), so each run is pinned to one core, the files are kept per CPU in
 tests/golden/<cpu>/, and they are compared only under the versions they were recorded with (the
-test is skipped, saying why, elsewhere). Record them for this CPU from the code before a change,
-or anew after a change that is meant to alter results, with:
+test is skipped, saying why, elsewhere); the runs use XLA's default flags (XLA_FLAGS is dropped
+for them). The test is behind the `slow` marker: run it before and after a
+refactor with
 
-    RLBR_RECORD_GOLDEN=1 python -m pytest tests/test_golden.py -n 0
+    python -m pytest tests/test_golden.py -m slow -n 0
+
+and record the files for this CPU from the code before a change, or anew after a change that is
+meant to alter results, with:
+
+    RLBR_RECORD_GOLDEN=1 python -m pytest tests/test_golden.py -m slow -n 0
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+pytestmark = pytest.mark.slow
 
 def _cpu() -> tuple[str, str]:
     """(a short id of this CPU, its model name): a hash of the model name and its flags."""
@@ -61,9 +69,10 @@ def _deterministic_rows(path: Path) -> list[dict[str, str]]:
 
 def _run(method: str, out: Path) -> Path:
     core = min(os.sched_getaffinity(0))
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # XLA's defaults
     subprocess.run(["taskset", "-c", str(core), sys.executable, "-m", "rlbr", "train",
                     "--method", method, *METHODS[method], *COMMON, "--out", str(out)],
-                   check=True, capture_output=True, text=True)
+                   check=True, capture_output=True, text=True, env=env)
     return out / "Pendulum-v1" / "fixed_50" / method / "seed0"
 
 

@@ -133,7 +133,9 @@ def test_actor_ignores_h(sampled):
                               jax.tree.leaves(agent.sac.actor_params)[0])
 
 
-@pytest.mark.parametrize("bags,config", [("arbitrary:10-30:-5..5", TINY_HC), ("traj", TINY_HC),
-                                         ("fixed:20", TINY_GRU)], ids=["arbitrary", "traj", "gru"])
+@pytest.mark.parametrize("bags,config", [
+    pytest.param("arbitrary:10-30:-5..5", TINY_HC, id="arbitrary"),
+    pytest.param("traj", TINY_HC, id="traj", marks=pytest.mark.slow),
+    pytest.param("fixed:20", TINY_GRU, id="gru", marks=pytest.mark.slow)])
 def test_trains_and_resumes_exactly(tmp_path, monkeypatch, bags, config):
     assert_resumes_exactly(tmp_path, monkeypatch, method="hc", bags=bags, hc=config)

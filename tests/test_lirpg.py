@@ -94,6 +94,7 @@ def test_meta_gradient_reaches_r_in_only_through_the_policy_update(overrides, mo
     assert int(after.adam_t) == SMALL.epochs * SMALL.num_minibatches
 
 
+@pytest.mark.slow
 def test_trains_end_to_end_with_the_combined_mix(tmp_path):
     config = tiny(tmp_path, method="lirpg", steps=400, eval_every=400,
                   lirpg=dataclasses.replace(TINY_LIRPG, mix="combined"))

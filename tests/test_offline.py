@@ -79,7 +79,8 @@ def assert_bag_sums(out: dict, start, end, reward=None, atol=1e-4):
         np.testing.assert_allclose(out["bag_sum_hat"], reward, atol=1e-5)
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow)
+                                    if m in ("rbt-nobidir", "rbt-nostate") else m for m in METHODS])
 def test_every_method_on_cut_bags(method, tmp_path, capsys):
     a = arrays()
     np.savez(tmp_path / "log.npz", **a)

@@ -133,8 +133,9 @@ def test_length_weighted_loss_is_the_least_squares_weighting():
 
 
 @pytest.mark.parametrize("cls,length_weighted,step_inputs",
-                         [(RBT, False, False), (RBT, True, False), (RBTNoBidir, False, False),
-                          (RBT, False, True), (RBTNoBidir, False, True)])
+                         [(RBT, False, True), *(pytest.param(*case, marks=pytest.mark.slow) for case
+                          in ((RBT, False, False), (RBT, True, False), (RBTNoBidir, False, False),
+                              (RBTNoBidir, False, True)))])
 def test_least_squares_readout_is_the_bag_loss_minimum_over_the_readout(cls, length_weighted,
                                                                         step_inputs):
     """solve_readout leaves the bag loss, taken over the same bags, with no gradient along r̂'s
@@ -250,7 +251,7 @@ def test_padding_is_inert():
                                eval_loss(learner, rbt.as_batch(w))[0], rtol=1e-5)
 
 
-@pytest.mark.parametrize("cls", [RBT, RBTNoBidir])
+@pytest.mark.parametrize("cls", [RBT, pytest.param(RBTNoBidir, marks=pytest.mark.slow)])
 def test_packed_windows_give_each_window_its_own_outputs_and_loss(cls):
     """Whole episodes of 3..12 steps packed into 40-step rows (pack_windows): each window's r̂ is
     the one it gets alone (no attention across windows, causal or bidirectional, with the
@@ -278,7 +279,7 @@ def test_packed_windows_give_each_window_its_own_outputs_and_loss(cls):
     assert np.isfinite(method.fit(buf, np.random.default_rng(0), 5)["rbt_loss"])
 
 
-@pytest.mark.parametrize("length_weighted", [False, True])
+@pytest.mark.parametrize("length_weighted", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_micro_batches_add_up_to_the_whole_batch_gradient(length_weighted):
     """Slicing a step's windows into micro-batches (the paper profile on a small host) gives the
     whole batch's loss and gradient, bags and real steps counted over the whole batch; windows
@@ -362,7 +363,8 @@ def trained_without_step_inputs():
     return train_three_rounds(dataclasses.replace(TINY, step_inputs=False))
 
 
-@pytest.mark.parametrize("model", ["trained", "trained_by_gradient", "trained_without_step_inputs"])
+@pytest.mark.parametrize("model", ["trained", *(pytest.param(m, marks=pytest.mark.slow) for m
+                                   in ("trained_by_gradient", "trained_without_step_inputs"))])
 def test_redistributed_rewards_sum_to_bags_and_recover_the_step_reward(model, request):
     """On the training bags, per-bag sums of r̂ match the bag rewards; on held-out episodes,
     r̂ correlates with the hidden step reward far better than the uniform share does (measured:
@@ -409,6 +411,7 @@ def test_relabel_writes_every_step_once_with_one_pass_per_window(trained, monkey
         (1 << (real[-1] - 1).bit_length(), W)]
 
 
+@pytest.mark.slow
 def test_windows_per_pass_change_no_label_and_no_readout(trained):
     """relabel_batch sets only how many windows go through the model at once: the labels it
     writes and the readout it solves are the same at 1, 8 and 64 (the report merges runs that
@@ -513,8 +516,8 @@ def test_the_refresh_sweeps_the_whole_buffer_while_new_steps_settle(trained, mon
     assert method.refresh_cursor == 4000
 
 
-@pytest.mark.parametrize("cls", [RBTNone, *(pytest.param(c, marks=pytest.mark.slow)
-                                           for c in (RBTNoBidir, RBTNoState))], ids=lambda c: c.name)
+@pytest.mark.slow  # tests/test_train.py trains every method end to end in the default suite
+@pytest.mark.parametrize("cls", [RBTNone, RBTNoBidir, RBTNoState], ids=lambda c: c.name)
 def test_ablations_train_end_to_end(cls):
     """Each ablation pre-trains (200 steps) and writes its r̂ on every settled step; rbt-none
     holds both switches, the other two cost a compilation each and are marked slow."""
