@@ -1,6 +1,15 @@
 import os
 import tempfile
 
+# One xdist worker per core, each pinned to its own (its CLI subprocesses inherit it): XLA gives
+# every process a thread pool as wide as the cores it may use, so unpinned workers oversubscribe
+# the cores with each other's threads. A test compares only runs made in one worker, hence on
+# one core.
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
+    _cores = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Most of a tiny test run is XLA compilation of programs that other tests (and the CLI
 # subprocesses, which inherit this environment) compile again; a persistent cache shared by the

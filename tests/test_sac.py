@@ -108,10 +108,10 @@ def constant_reward_q(truncation_discount):
     # A large tau makes the value iteration converge within the burst; no entropy in the target,
     # so the fixed point is known exactly.
     config = SACConfig(
-        hidden_dims=(64, 64), gamma=0.9, tau=0.05, critic_lr=1e-3, backup_entropy=False
-    )
+        hidden_dims=(64, 64), gamma=0.9, tau=0.05, critic_lr=1e-3, backup_entropy=False,
+        batch_size=32)
     agent = SAC.create(jax.random.PRNGKey(0), 3, 1, config)
-    agent, _ = update(agent, data, 0, capacity, capacity, 1500)
+    agent, _ = update(agent, data, 0, capacity, capacity, 1000)
     return float(q_values(agent, data["obs"], data["action"]).mean())
 
 
