@@ -131,24 +131,19 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         if key not in top:
             raise RlbrError(f"{doc.path}:1: {key}: missing (required: {', '.join(REQUIRED)})")
 
-    envs = doc.items(top["envs"][1], "envs", str)
-    for env, node in envs:
-        try:
-            make_env(env).close()
-        except RlbrError as e:
-            raise doc.error(node, "envs", str(e)) from None
-    bags = doc.items(top["bags"][1], "bags", str)
-    for text, node in bags:
-        try:
-            parse_bags(text)
-        except RlbrError as e:
-            raise doc.error(node, "bags", str(e)) from None
-    methods = doc.items(top["methods"][1], "methods", str)
-    for method, node in methods:
-        try:
-            get_method(method)
-        except RlbrError as e:
-            raise doc.error(node, "methods", str(e)) from None
+    def checked(key: str, check) -> list:
+        """The strings listed under `key`, each passed to `check` (which raises RlbrError)."""
+        items = doc.items(top[key][1], key, str)
+        for text, node in items:
+            try:
+                check(text)
+            except RlbrError as e:
+                raise doc.error(node, key, str(e)) from None
+        return items
+
+    envs = checked("envs", lambda env: make_env(env).close())
+    bags = checked("bags", parse_bags)
+    methods = checked("methods", get_method)
     seeds = doc.items(top["seeds"][1], "seeds", int)
     for seed, node in seeds:
         if seed < 0:
