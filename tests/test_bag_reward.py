@@ -82,8 +82,7 @@ def test_malformed_bag_rewards_are_refused(text):
         validate(TrainConfig(method="uniform", bag_reward=text))
 
 
-@pytest.mark.parametrize("method", ["rrd", "rrd-unbiased", "rbt", "rbt-none", "diaster", "lrr",
-                                    "hc"])
+@pytest.mark.parametrize("method", ["rrd", "rrd-unbiased", "rbt", "rbt-none", "diaster", "lrr"])
 @pytest.mark.parametrize("aggregate", ["max", "min"])
 def test_methods_that_assume_sums_refuse_max_and_min(method, aggregate):
     with pytest.raises(RlbrError) as error:
@@ -98,9 +97,8 @@ def test_what_each_method_accepts():
     for name in ("rrd", "rrd-unbiased", "diaster", "lrr", "rbt", "rbt-nobidir", "rbt-nostate",
                  "rbt-none"):
         assert accepts[name] == linear
-    for name in ("oracle", "sac", "uniform", "ircr", "lirpg", "shaping", "rnd"):
+    for name in ("oracle", "sac", "uniform", "ircr", "lirpg", "shaping", "rnd", "hc"):
         assert accepts[name] == linear | {"max", "min"}
-    assert accepts["hc"] == {"sum"}
 
 
 @pytest.mark.parametrize("gamma", [0.9, 0.5])
@@ -183,3 +181,45 @@ def test_lrr_trains_end_to_end_and_the_buffer_stores_the_aggregate(aggregate, tm
     for start, end, reward in zip(bags.start, bags.end, bags.reward):
         r = buffer.step_reward[buffer.rows(np.arange(start, end + 1))].astype(np.float64)
         assert reward == pytest.approx(expected(aggregate, r), rel=1e-5)
+
+
+def test_hc_regulariser_weighs_each_interval_as_its_bag_reward():
+    """hc's (H_ω(I) − s·R)²: `mean` on label R is `sum` on label n·R, `discounted:1` is `sum`,
+    `discounted:G` weighs the singleton's b_φ of slot k by G^k (the GRU's read, not a sum, is
+    matched to R), and `max`/`min` turn it off. Intervals of 3..6 valid slots in rows of 6."""
+    import jax.numpy as jnp
+
+    from rlbr.methods.hc.agent import interval_error
+
+    rng = np.random.default_rng(0)
+    n = np.array([6, 3, 5, 4])
+    valid = np.arange(6)[None] < n[:, None]
+    b = np.where(valid, rng.normal(size=(4, 6)), 0.0).astype(np.float32)
+    through = jnp.asarray(np.cumsum(b, axis=1))  # H stays put after the last valid slot
+    reward = rng.normal(size=4).astype(np.float32)
+    complete = np.array([True, True, False, True])
+    batch = {"valid": jnp.asarray(valid), "complete": jnp.asarray(complete),
+             "row_reward": jnp.asarray(reward)}
+    err = lambda kind, gamma=1.0, additive=True, labels=reward: float(interval_error(
+        through, {**batch, "row_reward": jnp.asarray(labels)}, (kind, gamma), additive))
+    mean_sq = lambda e: float(np.mean(e[complete]))
+    assert err("sum") == pytest.approx(mean_sq((b.sum(1) - reward) ** 2), rel=1e-5)
+    assert err("mean") == pytest.approx(err("sum", labels=n * reward), rel=1e-6)
+    assert err("discounted", 1.0) == err("sum")
+    weights = 0.8 ** np.arange(6)
+    assert err("discounted", 0.8) == pytest.approx(
+        mean_sq(((b * weights).sum(1) - reward) ** 2), rel=1e-5)
+    assert err("discounted", 0.8, additive=False) == pytest.approx(err("sum"), rel=1e-6)
+    assert err("max") == err("min") == 0.0
+
+
+@pytest.mark.parametrize("aggregate", ["discounted:0.9", "max"])
+def test_hc_trains_end_to_end_under_other_bag_rewards(aggregate, tmp_path):
+    args = ["train", "--method", "hc", "--bag-reward", aggregate, "--out", str(tmp_path), *TINY,
+            "--hc.hidden-dims", "32", "32", "--hc.interval-steps", "64"]
+    assert main(args) == 0
+    rows = (tmp_path / "Pendulum-v1" / "fixed_25" / "hc" / "seed0" / "train.csv").read_text()
+    header, last = rows.splitlines()[0].split(","), rows.splitlines()[-1].split(",")
+    assert "nan" not in last
+    reg = float(last[header.index("hc_reg")])
+    assert (reg == 0.0) == (aggregate == "max")

@@ -26,6 +26,13 @@ or overlaps (arbitrary) a bag's sum is not one that H forms, so we tie H to what
 reveals, as HC ties H to its signal intervals' rewards; that also runs on the intervals of the
 batch below, with no second pass of H.
 
+Under a non-sum `--bag-reward` (methods-new.md §4.2-4.3) the regulariser compares the
+interval's weighted sum with the label on the sum's scale, (Σ_k ω_k b_φ(s_k, a_k) − s·R_I)²:
+`mean` is H(I) against n·R_I (n the interval's steps), `discounted:G` weighs slot k by G^k (the
+GRU form's read of I is matched to R_I itself: it can weigh the steps as it likes), and `max`
+and `min`, which no weighted sum gives, turn the regulariser off (λ = 0, a heuristic: the
+Q-over-history part holds for any interval reward).
+
 C, the actor and α are updated by SAC's own `update_step`, on the reward
 r_t + γ·discount·H̄' − h_t, which makes SAC's target y − h_t and so its critic loss the TD part of
 HC's; H takes its own step on the same loss (same batch, same a'), both from the same parameters,
@@ -166,18 +173,21 @@ class HCAgent(struct.PyTreeNode):
     h_opt_state: optax.OptState
     h: nn.Module = struct.field(pytree_node=False)
     config: HCConfig = struct.field(pytree_node=False)
+    bag_reward: tuple[str, float] = struct.field(pytree_node=False, default=("sum", 1.0))
+    """(kind, G) of the run's --bag-reward: what `interval_error` compares H(I) with."""
 
     @classmethod
-    @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5))
+    @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5, 6))
     def create(cls, key: jax.Array, obs_dim: int, act_dim: int, sac_config: sac.SACConfig,
-               config: HCConfig) -> HCAgent:
+               config: HCConfig, bag_reward: tuple[str, float] = ("sum", 1.0)) -> HCAgent:
         sac_key, h_key = jax.random.split(key)
         agent = sac.SAC.create(sac_key, obs_dim + 1, act_dim, sac_config)
         h = history_network(config)
         h_params = h.init(h_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                           jnp.ones((1, 1), bool))
         return cls(sac=agent, h_params=h_params, target_h_params=h_params,
-                   h_opt_state=agent.critic_tx.init(h_params), h=h, config=config)
+                   h_opt_state=agent.critic_tx.init(h_params), h=h, config=config,
+                   bag_reward=bag_reward)
 
 
 def with_position(obs: jax.Array, position: jax.Array, norm: float) -> jax.Array:
@@ -237,11 +247,22 @@ def next_history(through: jax.Array, batch: dict) -> jax.Array:
     return jnp.where(batch["end"], 0.0, through[batch["row"], batch["slot"]])
 
 
-def interval_error(through: jax.Array, batch: dict) -> jax.Array:
+def interval_error(through: jax.Array, batch: dict, bag_reward: tuple[str, float] = ("sum", 1.0),
+                   additive: bool = True) -> jax.Array:
     """The regulariser from `through_slots`: the mean over the complete intervals of the batch of
-    (H(I) − R_I)²; 0 if none is complete. H stays put after a row's last valid slot, so the
-    last slot holds H(I)."""
-    error = jnp.square(through[:, -1] - batch["row_reward"])
+    (H_ω(I) − s·R_I)²; 0 if none is complete, or for `max`/`min` (see the module docstring).
+    H stays put after a row's last valid slot, so the last slot holds H(I); `additive` H (the
+    singleton's Σ b_φ) gives each slot's b_φ as the step of H, which `discounted` weighs."""
+    kind, gamma = bag_reward
+    if kind in ("max", "min"):
+        return jnp.zeros(())
+    total, target = through[:, -1], batch["row_reward"]
+    if kind == "mean":
+        target = target * batch["valid"].sum(1)
+    elif kind == "discounted" and gamma != 1.0 and additive:
+        step = jnp.diff(through, axis=1, prepend=0.0)  # b_φ of each slot, 0 off the interval
+        total = (step * gamma ** jnp.arange(through.shape[1], dtype=through.dtype)).sum(1)
+    error = jnp.square(total - target)
     return jnp.where(batch["complete"], error, 0.0).sum() / jnp.maximum(batch["complete"].sum(), 1)
 
 
@@ -261,7 +282,8 @@ def update_step(agent: HCAgent, batch: dict, norm: float) -> tuple[HCAgent, dict
 
     def h_loss_fn(params):
         through = through_slots(agent.h, params, batch)
-        h, reg = history(through, batch), interval_error(through, batch)
+        h = history(through, batch)
+        reg = interval_error(through, batch, agent.bag_reward, agent.config.history == "singleton")
         return jnp.square(h + c - target).sum(axis=0).mean() + agent.config.reg_coef * reg, (h, reg)
 
     (_, (h, reg)), grads = jax.value_and_grad(h_loss_fn, has_aux=True)(agent.h_params)

@@ -96,9 +96,9 @@ class HC(BagEnd):
 
     name = "hc"
     section = "hc"
-    bag_rewards = ("sum",)
-    """Its Σ b_φ regulariser assumes sums; the weighted forms of methods-new.md §4.3 are not
-    built, so other aggregates are refused."""
+    bag_rewards = ("sum", "mean", "discounted", "max", "min")
+    """Its Σ b_φ regulariser weighs the steps as the aggregate does (mean, discounted) and is
+    off for max and min (rlbr.methods.hc.agent, interval_error)."""
     normalisable = False  # its agent is not SAC on per-step labels
     metric_names = sac.METRIC_NAMES + METRICS
 
@@ -147,7 +147,8 @@ class HC(BagEnd):
 
     # --- agent ---------------------------------------------------------------------------
     def create_agent(self, key):
-        return HCAgent.create(key, self.obs_dim, self.act_dim, self.run.sac, self.hc)
+        return HCAgent.create(key, self.obs_dim, self.act_dim, self.run.sac, self.hc,
+                              (self.bag_reward.kind, float(self.bag_reward.gamma)))
 
     def update_agent(self, agent, mirror, buffer, num_updates):
         self.attach(buffer)
