@@ -8,7 +8,10 @@ import tempfile
 _worker = os.environ.get("PYTEST_XDIST_WORKER", "")
 if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
     _cores = sorted(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
+    try:
+        os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
+    except OSError:  # a sandbox that forbids it: the workers share the cores
+        pass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Most of a tiny test run is XLA compilation of programs that other tests (and the CLI
