@@ -160,6 +160,7 @@ class Trainer:
             progress.close()
             self.scalars.close()
         summary = {"status": "finished", "env_step": self.step, "final_return": self.last_eval,
+                   "random_return": float(np.mean(random_returns(self.eval_envs, self.config.seed))),
                    "wall_s": self.wall_s(), "method": self.config.method, "env": self.config.env,
                    "bags": self.config.bags, "seed": self.config.seed}
         write_json(self.dir / "summary.json", summary)
@@ -330,6 +331,23 @@ def evaluate(method, agent, envs, seed: int) -> np.ndarray:
             obs[i], _, terminated, truncated, info = envs[i].step(actions[i])
             returns[i] += info["step_reward"]
             alive[i] = not (terminated or truncated)
+    return returns
+
+
+def random_returns(envs, seed: int) -> np.ndarray:
+    """True returns of a uniformly random policy from the evaluation's start states (one episode
+    per env, its own action stream): the random-policy score that `rlbr report --aggregate`
+    normalises by. Evaluation resets every env with its own seed, so this changes no log."""
+    rng = np.random.default_rng([seed, 7])
+    returns = np.zeros(len(envs))
+    for i, env in enumerate(envs):
+        env.reset(seed=episode_seed(seed, 1, i))
+        low, high = env.action_space.low, env.action_space.high
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(rng.uniform(low, high).astype(np.float32))
+            returns[i] += info["step_reward"]
+            done = terminated or truncated
     return returns
 
 
