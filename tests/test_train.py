@@ -115,6 +115,12 @@ def test_summary_records_the_random_policy_return_from_the_evaluation_start_stat
     assert saved["random_return"] == summary["random_return"] == float(np.mean(returns))
     assert np.isfinite(returns).all() and len(set(returns.tolist())) == 3  # three start states
     assert (random_returns(envs, config.seed) == returns).all()
+    # benchmarks/random_returns.py fills in the same value for a run made before it was recorded
+    (run_dir(config) / "summary.json").write_text(json.dumps(
+        {k: v for k, v in saved.items() if k != "random_return"}))
+    script = Path(__file__).parents[1] / "benchmarks" / "random_returns.py"
+    subprocess.run([sys.executable, str(script), str(tmp_path)], check=True, capture_output=True)
+    assert json.loads((run_dir(config) / "summary.json").read_text()) == saved
 
 
 def test_pendulum_learns_with_dense_bags(tmp_path):
