@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rlbr.envs import make_env
-from rlbr.train.loop import random_returns
+from rlbr.train.loop import evaluation_envs, random_returns
 from rlbr.train.rundir import write_json
 
 
@@ -27,8 +26,7 @@ def fill(summary_path: Path) -> float | None:
     if summary.get("status") != "finished" or "random_return" in summary:
         return None
     config = json.loads((summary_path.parent / "spec.json").read_text())["config"]
-    envs = [make_env(config["env"], bags="dense", seed=config["seed"] + 42)
-            for _ in range(config["eval_episodes"])]
+    envs = evaluation_envs(config["env"], config["seed"], config["eval_episodes"])
     summary["random_return"] = float(np.mean(random_returns(envs, config["seed"])))
     for env in envs:
         env.close()

@@ -26,7 +26,7 @@ from rlbr.methods.lrr import LRRConfig
 from rlbr.methods.rbt import RBTConfig
 from rlbr.pytrees import restore_pytree
 from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved, resumed_config
-from rlbr.train.loop import random_returns, train
+from rlbr.train.loop import evaluation_envs, random_returns, train
 from rlbr.train.rundir import read_csv, run_path
 
 TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, update_every=50,
@@ -105,12 +105,10 @@ def test_every_method_trains_end_to_end(tmp_path, method):
 def test_summary_records_the_random_policy_return_from_the_evaluation_start_states(tmp_path):
     """summary.json's random_return (what `rlbr report --aggregate` scores as 0) is the mean
     return of a uniformly random policy from the evaluation's start states, the same on a rerun."""
-    from rlbr.envs import make_env
-
     config = tiny(tmp_path, steps=300, eval_every=300, eval_episodes=3)
     summary = train(config)
     saved = json.loads((run_dir(config) / "summary.json").read_text())
-    envs = [make_env("Pendulum-v1", bags="dense", seed=config.seed + 42) for _ in range(3)]
+    envs = evaluation_envs("Pendulum-v1", config.seed, 3)
     returns = random_returns(envs, config.seed)
     assert saved["random_return"] == summary["random_return"] == float(np.mean(returns))
     assert np.isfinite(returns).all() and len(set(returns.tolist())) == 3  # three start states

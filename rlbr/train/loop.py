@@ -93,7 +93,7 @@ class Trainer:
         c = config
         self.spec = parse_bags(c.bags) if spec is None else spec
         self.env = make_env(c.env, bags=self.spec, seed=c.seed, bag_reward=c.bag_reward)
-        self.eval_envs = [make_env(c.env, bags="dense", seed=c.seed + 42) for _ in range(c.eval_episodes)]
+        self.eval_envs = evaluation_envs(c.env, c.seed, c.eval_episodes)
         obs_dim = int(np.prod(self.env.observation_space.shape))
         act_dim = int(np.prod(self.env.action_space.shape))
         self.buffer = ReplayBuffer(min(c.buffer_size, c.steps), obs_dim, act_dim)
@@ -334,21 +334,27 @@ def evaluate(method, agent, envs, seed: int) -> np.ndarray:
     return returns
 
 
+def evaluation_envs(env: str, seed: int, episodes: int) -> list:
+    """The envs `evaluate` steps, one per episode, on the true dense reward."""
+    return [make_env(env, bags="dense", seed=seed + 42) for _ in range(episodes)]
+
+
+class RandomPolicy:
+    """Uniform actions over a Box space, asked for as `evaluate` asks a method."""
+
+    def __init__(self, space, seed: int):
+        self.space, self.rng = space, np.random.default_rng([seed, 7])
+
+    def act_deterministic(self, agent, obs: np.ndarray) -> np.ndarray:
+        shape = (len(obs), *self.space.shape)
+        return self.rng.uniform(self.space.low, self.space.high, shape).astype(np.float32)
+
+
 def random_returns(envs, seed: int) -> np.ndarray:
-    """True returns of a uniformly random policy from the evaluation's start states (one episode
-    per env, its own action stream): the random-policy score that `rlbr report --aggregate`
-    normalises by. Evaluation resets every env with its own seed, so this changes no log."""
-    rng = np.random.default_rng([seed, 7])
-    returns = np.zeros(len(envs))
-    for i, env in enumerate(envs):
-        env.reset(seed=episode_seed(seed, 1, i))
-        low, high = env.action_space.low, env.action_space.high
-        done = False
-        while not done:
-            _, _, terminated, truncated, info = env.step(rng.uniform(low, high).astype(np.float32))
-            returns[i] += info["step_reward"]
-            done = terminated or truncated
-    return returns
+    """`evaluate` of a uniformly random policy (its own action stream): the random-policy score
+    that `rlbr report --aggregate` normalises by. Evaluation resets every env with its own seed,
+    so this changes no log."""
+    return evaluate(RandomPolicy(envs[0].action_space, seed), None, envs, seed)
 
 
 def train(config: TrainConfig) -> dict:
