@@ -8,6 +8,8 @@ import tempfile
 _worker = os.environ.get("PYTEST_XDIST_WORKER", "")
 if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
     _cores = sorted(os.sched_getaffinity(0))
+    # what a test that starts machine-wide daemons (the SLURM cluster) gives them back
+    os.environ.setdefault("RLBR_TESTS_ALL_CORES", ",".join(map(str, _cores)))
     try:
         os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
     except OSError:  # a sandbox that forbids it: the workers share the cores

@@ -176,6 +176,22 @@ def test_malformed_spec_is_refused_with_line_and_key(tmp_path, capsys, text, whe
 
 
 # ------------------------------------------------------------------------------- running sweeps
+def wait_for_checkpoint(run: Path, proc: subprocess.Popen, timeout: float = 120,
+                        on_timeout=lambda: "") -> None:
+    """Wait until `run` holds a checkpoint; fail with the sweep's output if the sweep exits or
+    the time runs out (then the sweep is killed first, so that reading its output cannot hang)."""
+    deadline = time.monotonic() + timeout
+    while not (run / "checkpoint" / "checkpoint.json").exists():
+        if proc.poll() is not None:
+            pytest.fail(f"the sweep exited ({proc.returncode}) first:\n{proc.communicate()[0]}")
+        if time.monotonic() > deadline:
+            detail = on_timeout()
+            proc.kill()
+            pytest.fail(f"no checkpoint in {run} after {timeout:.0f} s; {detail}\n"
+                        f"{proc.communicate()[0]}")
+        time.sleep(0.1)
+
+
 def test_interrupted_sweep_reruns_only_what_is_missing(tmp_path):
     spec = write(tmp_path, "name: resume\nenvs: [Pendulum-v1]\nbags: [fixed:20]\n"
                  "methods: [uniform, sac]\nseeds: [0]\nsteps: 300\n" + TINY)
@@ -184,10 +200,7 @@ def test_interrupted_sweep_reruns_only_what_is_missing(tmp_path):
     command = [sys.executable, "-m", "rlbr.cli", "sweep", str(spec), "--out", str(out),
                "--max-parallel", "1"]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 120
-    while not (first / "checkpoint" / "checkpoint.json").exists():
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
-        time.sleep(0.2)
+    wait_for_checkpoint(first, proc)
     proc.send_signal(signal.SIGTERM)
     log = proc.communicate(timeout=60)[0]
     assert proc.returncode == 128 + signal.SIGTERM, log
@@ -246,7 +259,12 @@ def slurm_cluster():
     if shutil.which("sinfo") is None:
         pytest.skip("sinfo is absent: `bash tests/slurm/setup.sh` installs and starts a "
                     "single-node SLURM cluster (.ci/run does)")
-    setup = subprocess.run(["bash", str(TESTS / "slurm" / "setup.sh")], capture_output=True, text=True, check=False)
+    # On every core: tests/conftest.py pins this worker to one, and setup.sh sizes the node by
+    # the cores it may use; the daemons it starts would inherit the pin.
+    cores = os.environ.get("RLBR_TESTS_ALL_CORES")
+    setup = subprocess.run(["bash", str(TESTS / "slurm" / "setup.sh")], capture_output=True,
+                           text=True, check=False, preexec_fn=cores and (
+                               lambda: os.sched_setaffinity(0, map(int, cores.split(",")))))
     if setup.returncode != 0:
         pytest.fail(f"tests/slurm/setup.sh could not start the cluster:\n{setup.stdout}{setup.stderr}")
 
@@ -264,12 +282,15 @@ def test_slurm_sweep_requeues_and_completes(tmp_path, slurm_cluster):
     proc = subprocess.Popen([sys.executable, "-m", "rlbr.cli", "sweep", str(spec), "--out", str(out),
                              "--executor", "slurm"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 120
-    while not (first / "checkpoint" / "checkpoint.json").exists():
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
-        time.sleep(0.1)
-    subprocess.run(["scancel", "--signal=USR2", "--name=rlbr-slurm-test"], check=True)
-    log = proc.communicate(timeout=240)[0]
+    try:
+        wait_for_checkpoint(first, proc, on_timeout=lambda: subprocess.run(
+            ["squeue", "--name=rlbr-slurm-test", "-o", "%i %T %R"], capture_output=True,
+            text=True, check=False).stdout)
+        subprocess.run(["scancel", "--signal=USR2", "--name=rlbr-slurm-test"], check=True)
+        log = proc.communicate(timeout=240)[0]
+    finally:  # a failed test leaves no job queued and no sweep waiting for one
+        subprocess.run(["scancel", "--name=rlbr-slurm-test"], check=False)
+        proc.kill()
     assert proc.returncode == 0, log
     assert "submitted 1 job(s)" in log and "sweep slurm-test: 2 done" in log
     assert [run_status(r) for r in load_sweep(spec, out).runs] == ["done", "done"]
