@@ -262,9 +262,9 @@ def slurm_cluster():
     # On every core: tests/conftest.py pins this worker to one, and setup.sh sizes the node by
     # the cores it may use; the daemons it starts would inherit the pin.
     cores = os.environ.get("RLBR_TESTS_ALL_CORES")
-    setup = subprocess.run(["bash", str(TESTS / "slurm" / "setup.sh")], capture_output=True,
-                           text=True, check=False, preexec_fn=cores and (
-                               lambda: os.sched_setaffinity(0, map(int, cores.split(",")))))
+    unpin = ["taskset", "-c", cores] if cores and shutil.which("taskset") else []
+    setup = subprocess.run([*unpin, "bash", str(TESTS / "slurm" / "setup.sh")],
+                           capture_output=True, text=True, check=False)
     if setup.returncode != 0:
         pytest.fail(f"tests/slurm/setup.sh could not start the cluster:\n{setup.stdout}{setup.stderr}")
 
