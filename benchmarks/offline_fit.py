@@ -6,18 +6,18 @@ episodes (a random policy falling over, 20-60 steps), the rest in long ones (gai
 steps), 11-d observations drifting as a random walk, 3-d actions, and a step reward linear in the
 motion and the action with a withheld bonus at termination (as Hopper's). Bags of
 `--bags` are cut from it. The script times `rlbr.offline.fit` for `--steps` gradient steps with
-rbt's defaults (`pack` chosen by itself) and, with `--compare`, with windows alone
-(`--set rbt.pack=false`) for `--compare-steps` gradient steps; it prints the phases (the first
-readout solve and compilation, the gradient steps, prediction) and Pearson r of r̂ with the true
-step reward.
+rbt's defaults (`pack` and block attention chosen by themselves) and, for each `--against
+FIELD=VALUE`, the defaults with that one change for `--against-steps` gradient steps; it prints
+the phases (the first readout solve and compilation, the gradient steps, prediction) and Pearson
+r of r̂ with the true step reward.
 
-    python benchmarks/offline_fit.py --steps-total 48000 --steps 1000 --compare --compare-steps 20
+    python benchmarks/offline_fit.py --steps-total 48000 --steps 1000 \
+        --against rbt.attention_tile=0 --against rbt.pack=false --against-steps 20
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import time
@@ -86,9 +86,11 @@ def main() -> None:
                         help="share of the steps in short (20-60 step) episodes")
     parser.add_argument("--bags", default="fixed:1000")
     parser.add_argument("--steps", type=int, default=1000, help="gradient steps")
-    parser.add_argument("--compare", action="store_true",
-                        help="also time windows alone (rbt.pack=false)")
-    parser.add_argument("--compare-steps", type=int, default=20)
+    parser.add_argument("--against", action="append", default=[], metavar="FIELD=VALUE",
+                        help="also time the defaults with this one change (repeatable), e.g. "
+                             "rbt.pack=false (windows alone), rbt.attention_tile=0 (dense "
+                             "attention)")
+    parser.add_argument("--against-steps", type=int, default=20)
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="results JSON")
@@ -107,10 +109,10 @@ def main() -> None:
                "median_episode": int(np.median(lengths))}
     results["default"] = timed_fit(data, config, args.steps, args.seed)
     print("rbt defaults:", json.dumps(results["default"]), flush=True)
-    if args.compare:
-        alone = dataclasses.replace(config, rbt=dataclasses.replace(config.rbt, pack=False))
-        results["alone"] = timed_fit(data, alone, args.compare_steps, args.seed)
-        print("windows alone (pack=false):", json.dumps(results["alone"]), flush=True)
+    for item in args.against:
+        results[item] = timed_fit(data, with_assignment(config, item), args.against_steps,
+                                  args.seed)
+        print(f"{item}:", json.dumps(results[item]), flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(results, f, indent=1)

@@ -19,16 +19,21 @@ Padding is a suffix of every window (rlbr.buffer.Windows), so causal attention a
 away from real positions; the key mask makes that hold for any mask, and the bidirectional layer
 needs it anyway. Real outputs therefore never depend on what the padded positions hold. The
 segment mask does the same between windows packed into one row: the model has no positional
-input but the timestep, so a window's outputs are the same packed or alone.
+input but the timestep, so a window's outputs are the same packed or alone. Given the list of
+open tiles (`pairs`), the GPT blocks compute only those (rlbr.methods.block_attention): a row
+of many short windows then costs about what its windows cost alone, not its full length squared.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from rlbr.methods.block_attention import block_attention
 
 BIG_NEG = -1e9
 """Finite logit for masked keys: a row with no real key (an all-padding window) stays finite."""
@@ -43,9 +48,12 @@ class Block(nn.Module):
     dropout: float
 
     @nn.compact
-    def __call__(self, x, mask, deterministic: bool):
-        attn = nn.MultiHeadDotProductAttention(num_heads=self.heads, dropout_rate=self.dropout,
-                                               deterministic=deterministic)
+    def __call__(self, x, mask, deterministic: bool, attend=None):
+        """`attend`: an attention function in place of dense masked attention (then `mask`
+        is None), see RewardBagTransformer's `pairs`."""
+        attn = nn.MultiHeadDotProductAttention(
+            num_heads=self.heads, dropout_rate=self.dropout, deterministic=deterministic,
+            attention_fn=attend or nn.dot_product_attention)
         x = x + nn.Dropout(self.dropout, deterministic=deterministic)(attn(nn.LayerNorm()(x), mask=mask))
         y = nn.Dense(self.mlp_ratio * self.width)(nn.LayerNorm()(x))
         y = nn.Dense(self.width)(nn.relu(y))
@@ -85,11 +93,18 @@ class RewardBagTransformer(nn.Module):
     from step t's own [h_t, inputs], which the bidirectional layer would mix with other steps'
     and the ablation's MLP would bend (Hopper's reward is linear in them)."""
 
+    attention_tile: int = 128
+    """Tokens per tile of block attention (rlbr.methods.block_attention), used when a call
+    passes `pairs` built for this tile."""
+
     @nn.compact
     def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
-                 readout_input: bool = False, next_obs=None, terminated=None):
+                 readout_input: bool = False, next_obs=None, terminated=None, pairs=None):
         """(r̂, ŝ), or (r̂, ŝ, x) with `readout_input`: x (B, W, F) are the inputs of the
-        reward's last affine map, r̂_t = x_t·w + b (see `readout`)."""
+        reward's last affine map, r̂_t = x_t·w + b (see `readout`). With `pairs`
+        (block_attention.tile_pairs of segment and mask) the GPT blocks compute attention on
+        the listed tiles only; the outputs are the same up to rounding. It leaves out
+        attention dropout, so it is refused while dropout trains."""
         batch, length = mask.shape
         if segment is None:
             segment = jnp.zeros(mask.shape, jnp.int32)
@@ -101,11 +116,20 @@ class RewardBagTransformer(nn.Module):
         a = nn.Dense(d, name="action_embed")(action) + time
         x = jnp.stack([s, a], axis=2).reshape(batch, 2 * length, d)  # s_0, a_0, s_1, a_1, ...
         x = nn.Dropout(self.dropout, deterministic=deterministic)(nn.LayerNorm()(x))
-        causal = jnp.tril(jnp.ones((2 * length, 2 * length), bool))
-        token_same = jnp.repeat(jnp.repeat(same, 2, axis=1), 2, axis=2)
-        attn_mask = (causal[None] & token_same)[:, None]
+        if pairs is None:
+            causal = jnp.tril(jnp.ones((2 * length, 2 * length), bool))
+            token_same = jnp.repeat(jnp.repeat(same, 2, axis=1), 2, axis=2)
+            attn_mask, attend = (causal[None] & token_same)[:, None], None
+        else:
+            if self.dropout > 0 and not deterministic:
+                raise ValueError("block attention has no attention dropout: train with dropout 0")
+            attn_mask = None
+            attend = functools.partial(block_attention, pairs=pairs, tile=self.attention_tile,
+                                       segment=jnp.repeat(segment, 2, axis=1),
+                                       real=jnp.repeat(mask, 2, axis=1))
         for _ in range(self.layers):
-            x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic)
+            x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic,
+                                                                   attend)
         h = nn.LayerNorm()(x).reshape(batch, length, 2 * d)  # [out(s_t); out(a_t)]
         g = h
         if self.step_inputs:

@@ -13,7 +13,10 @@ next-state loss), and SAC trains on r̂. Departures from the authors' code, all 
 - the bidirectional layer scales q·k by 1/sqrt(d), as the paper writes;
 - weight decay skips biases and LayerNorm scales;
 - ours, not in §6: no timestep embedding by default (`time_embedding`; the paper profile has
-  it), as with fixed bags the timestep tells a step's place in its bag.
+  it), as with fixed bags the timestep tells a step's place in its bag;
+- ours, speed only: short windows may be packed several to a row (`pack`), and a gradient step
+  on such rows computes attention on the open tiles of the mask only (`attention_tile`,
+  rlbr.methods.block_attention); both leave every window's outputs as they are alone.
 
 Modules, one job each: config.py (RBTConfig, PAPER), learner.py (the pure-JAX learner: state,
 losses, update, forward pass), readout.py (the least-squares readout solve), windows.py
@@ -22,18 +25,19 @@ with the window length and the training schedule). The network is rlbr.methods.t
 This package re-exports the names other code uses.
 """
 
-from rlbr.methods.rbt.config import PACK_BELOW, PAPER, RBTConfig
+from rlbr.methods.rbt.config import BLOCK_BELOW, PACK_BELOW, PAPER, RBTConfig
 from rlbr.methods.rbt.learner import (BATCH_FIELDS, TRAIN_METRICS, RBTLearner, as_batch, bag_sums,
                                       discounted_bag_sums, forward, gradients, learner_bag_sums,
-                                      loss_fn, predict, real_counts, update, update_step)
+                                      loss_fn, predict, real_counts, update, update_step,
+                                      with_pairs)
 from rlbr.methods.rbt.method import (INIT_STREAM, RBT, RECOVERY_METRICS, RBTNoBidir, RBTNone,
                                      RBTNoState, uniform_share)
 from rlbr.methods.rbt.readout import RIDGE_GRID, readout_sums, ridge_solve, solve_readout
 from rlbr.methods.rbt.windows import predict_windows, relabel, tiles, window_chunks
 
-__all__ = ["BATCH_FIELDS", "INIT_STREAM", "PACK_BELOW", "PAPER", "RBT", "RECOVERY_METRICS",
+__all__ = ["BATCH_FIELDS", "BLOCK_BELOW", "INIT_STREAM", "PACK_BELOW", "PAPER", "RBT", "RECOVERY_METRICS",
            "RIDGE_GRID", "TRAIN_METRICS", "RBTConfig", "RBTLearner", "RBTNoBidir", "RBTNoState",
            "RBTNone", "as_batch", "bag_sums", "discounted_bag_sums", "forward", "gradients",
            "learner_bag_sums", "loss_fn", "predict", "predict_windows", "readout_sums",
            "real_counts", "relabel", "ridge_solve", "solve_readout", "tiles", "uniform_share",
-           "update", "update_step", "window_chunks"]
+           "update", "update_step", "window_chunks", "with_pairs"]

@@ -137,6 +137,15 @@ class RBTConfig:
     """Windows per forward pass when relabelling and solving the readout. On a CPU small batches
     run faster per window (benchmarks/results/speed/); the paper profile, meant for a GPU, keeps
     64."""
+    attention_tile: int = 128
+    """Block attention in gradient steps (ours; rlbr.methods.block_attention): the GPT blocks
+    compute attention on tiles of this many tokens, only those the causal, per-window mask
+    leaves open, when that is under `BLOCK_BELOW` of the dense cost; the loss and its gradient
+    are the dense ones up to rounding. It pays on long rows of packed short windows (logged data
+    of short and long episodes: 1.6-2.9x a gradient step, benchmarks/results/offline); windows alone,
+    whose causal mask closes only about half of their tiles, keep dense attention, so training
+    runs on environments are unchanged. Dense with dropout (block attention has no attention
+    dropout; the paper profile) or micro-batches; 0: always dense."""
     micro_batches: int = 1
     """Each gradient step's windows go through the model in this many sequential slices whose
     gradients add up to the whole batch's (ours): activation memory falls n-fold, which lets the
@@ -160,3 +169,9 @@ windows per forward pass (a size for a GPU); windows are never packed."""
 
 PACK_BELOW = 0.5
 """RBTConfig.pack = None packs when the mean real fraction of lone windows is below this."""
+BLOCK_BELOW = 0.5
+"""RBTConfig.attention_tile: block attention is used when the scores of the open tiles of a
+gradient step's rows (padded to tile_pairs' bucket) are under this share of the dense scores,
+rows x tokens². A listed score costs more than a dense one (gathers, the merge): on windows of
+whole 1000-step episodes, 56% of the dense scores ran 1.1-1.5x faster, on packed rows 29% ran
+1.6-2.9x faster (benchmarks/results/offline)."""

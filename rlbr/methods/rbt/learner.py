@@ -17,7 +17,8 @@ import optax
 from flax import struct
 
 from rlbr.buffer import Windows
-from rlbr.methods.rbt.config import RBTConfig
+from rlbr.methods.block_attention import balance_rows, bucket, open_tiles, padded
+from rlbr.methods.rbt.config import BLOCK_BELOW, RBTConfig
 from rlbr.methods.transformer import RewardBagTransformer, with_readout
 
 BATCH_FIELDS = ("obs", "action", "next_obs", "terminated", "timestep", "mask", "segment",
@@ -27,12 +28,44 @@ TRAIN_METRICS = ("rbt_loss", "rbt_bag_loss", "rbt_state_loss", "rbt_lr")
 """The metrics `update` returns."""
 
 
-def as_batch(windows: Windows, leading: tuple[int, ...] | None = None) -> dict[str, np.ndarray]:
-    """The arrays the model trains on, with the window axis optionally split into `leading`."""
+def as_batch(windows: Windows, leading: tuple[int, ...] | None = None,
+             config: RBTConfig | None = None) -> dict[str, np.ndarray]:
+    """The arrays the model trains on, with the window axis optionally split into `leading`
+    (the last of them the rows of one forward pass); with `config`, also block attention's
+    tile list where it pays (`with_pairs`)."""
     batch = {f: getattr(windows, f) for f in BATCH_FIELDS}
     if leading is not None:
         batch = {k: v.reshape(*leading, *v.shape[1:]) for k, v in batch.items()}
-    return batch
+    return batch if config is None else with_pairs(batch, config)
+
+
+def with_pairs(batch: dict[str, np.ndarray], config: RBTConfig,
+               force: bool = False) -> dict[str, np.ndarray]:
+    """`batch` with "pairs", the open tiles of each forward pass's rows (one padded list per
+    leading index, all of one length), when block attention applies (no dropout, one
+    micro-batch, rows of two tiles or more) and its scores are under BLOCK_BELOW of the dense
+    ones (rows x tokens²), or where it applies with `force` (to measure it); else `batch`.
+    With leading indices (gradient steps), the rows are first dealt out among them to balance
+    their tile counts (balance_rows): each step still takes `rows` of the batch's rows."""
+    tile = config.attention_tile
+    segment = batch["segment"]
+    leading, (rows, length) = segment.shape[:-2], segment.shape[-2:]
+    under_two_tiles = length < tile  # 2 tokens a step
+    if not tile or config.dropout > 0 or config.micro_batches > 1 or (
+            under_two_tiles and not force):
+        return batch
+    flat = {k: v.reshape(-1, *v.shape[len(leading):][1:]) for k, v in batch.items()}
+    found = open_tiles(flat["segment"], flat["mask"], tile)
+    steps = len(flat["segment"]) // rows
+    order = balance_rows(np.bincount(found[:, 0], minlength=steps * rows), steps)
+    where = np.argsort(order)[found[:, 0]]  # each found row's place after the deal
+    step, found = where // rows, np.concatenate([where[:, None] % rows, found[:, 1:]], 1)
+    size = bucket(int(np.bincount(step, minlength=steps).max()))
+    if not force and size * tile ** 2 >= BLOCK_BELOW * rows * (2 * length) ** 2:
+        return batch
+    pairs = np.stack([padded(found[step == k], size) for k in range(steps)])
+    dealt = {k: v[order].reshape(*leading, rows, *v.shape[1:]) for k, v in flat.items()}
+    return {**dealt, "pairs": pairs.reshape(*leading, size, 4)}
 
 
 class RBTLearner(struct.PyTreeNode):
@@ -62,7 +95,7 @@ class RBTLearner(struct.PyTreeNode):
             max_timestep=config.max_episode_steps, bidirectional=bidirectional,
             state_head=state_head, reward_temperature=config.reward_temperature,
             self_bias=config.self_bias, time_embedding=config.time_embedding,
-            step_inputs=config.step_inputs)
+            step_inputs=config.step_inputs, attention_tile=config.attention_tile)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                             jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool),
@@ -135,7 +168,8 @@ def forward(learner: RBTLearner, params, batch: dict, **kwargs):
     return learner.model.apply(params, learner.normalize(batch["obs"]), batch["action"],
                                batch["timestep"], batch["mask"], batch["segment"],
                                next_obs=learner.normalize(batch["next_obs"]),
-                               terminated=batch["terminated"], **kwargs)
+                               terminated=batch["terminated"], pairs=batch.get("pairs"),
+                               **kwargs)
 
 
 def loss_fn(params, learner: RBTLearner, batch: dict, key: jax.Array, deterministic: bool = False,

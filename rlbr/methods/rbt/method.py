@@ -173,7 +173,7 @@ class RBT(Uniform):
         for done in range(0, steps, c.train_steps):
             n = min(c.train_steps, steps - done)
             windows = self._as_sums(draw(rng, n * rows, self.window))
-            self.learner, metrics = update(self.learner, as_batch(windows, (n, rows)))
+            self.learner, metrics = update(self.learner, as_batch(windows, (n, rows), c))
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
         stale = int(self.learner.step) - self.solved_step >= c.readout_interval
