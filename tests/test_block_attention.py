@@ -63,7 +63,7 @@ def test_the_listed_tiles_are_exactly_the_open_ones(tile):
     assert len(expected) < 3 * tiles * (tiles + 1) // 2, "short windows leave tiles closed"
 
 
-@pytest.mark.parametrize("tile", [16, 32])
+@pytest.mark.parametrize("tile", [16, pytest.param(32, marks=pytest.mark.slow)])
 def test_block_attention_is_dense_masked_attention(tile):
     """On every real query (padded ones are never read), in value and in gradient; 45 steps give
     90 tokens, not a multiple of either tile."""
@@ -173,13 +173,15 @@ def test_dense_attention_where_block_attention_does_not_apply_or_pay(change):
 
 
 def test_the_model_refuses_block_attention_while_dropout_trains():
+    """Traced only (jax.eval_shape): the refusal comes before any computation."""
     segment, mask = packed_rows(1, 40, seed=0)
     model = RewardBagTransformer(obs_dim=OBS, width=16, heads=2, dropout=0.1, attention_tile=16)
     inputs = (jnp.zeros((1, 40, OBS)), jnp.zeros((1, 40, ACT)), jnp.zeros((1, 40), jnp.int32),
               jnp.asarray(mask), jnp.asarray(segment))
-    params = model.init(jax.random.key(0), *inputs)
     pairs = jnp.asarray(tile_pairs(segment, mask, 16))
-    model.apply(params, *inputs, pairs=pairs)  # deterministic: no dropout to leave out
+    keys = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
+    init = lambda deterministic: jax.eval_shape(lambda: model.init(
+        keys, *inputs, pairs=pairs, deterministic=deterministic))
+    init(True)  # no dropout to leave out
     with pytest.raises(ValueError, match="dropout"):
-        model.apply(params, *inputs, pairs=pairs, deterministic=False,
-                    rngs={"dropout": jax.random.key(1)})
+        init(False)
