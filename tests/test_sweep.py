@@ -10,10 +10,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+
+from test_train import _wait_for
 
 from rlbr.cli import main
 from rlbr.experiments.sweep import load_sweep, run_status
@@ -176,22 +177,6 @@ def test_malformed_spec_is_refused_with_line_and_key(tmp_path, capsys, text, whe
 
 
 # ------------------------------------------------------------------------------- running sweeps
-def wait_for_checkpoint(run: Path, proc: subprocess.Popen, timeout: float = 120,
-                        on_timeout=lambda: "") -> None:
-    """Wait until `run` holds a checkpoint; fail with the sweep's output if the sweep exits or
-    the time runs out (then the sweep is killed first, so that reading its output cannot hang)."""
-    deadline = time.monotonic() + timeout
-    while not (run / "checkpoint" / "checkpoint.json").exists():
-        if proc.poll() is not None:
-            pytest.fail(f"the sweep exited ({proc.returncode}) first:\n{proc.communicate()[0]}")
-        if time.monotonic() > deadline:
-            detail = on_timeout()
-            proc.kill()
-            pytest.fail(f"no checkpoint in {run} after {timeout:.0f} s; {detail}\n"
-                        f"{proc.communicate()[0]}")
-        time.sleep(0.1)
-
-
 def test_interrupted_sweep_reruns_only_what_is_missing(tmp_path):
     spec = write(tmp_path, "name: resume\nenvs: [Pendulum-v1]\nbags: [fixed:20]\n"
                  "methods: [uniform, sac]\nseeds: [0]\nsteps: 300\n" + TINY)
@@ -200,7 +185,7 @@ def test_interrupted_sweep_reruns_only_what_is_missing(tmp_path):
     command = [sys.executable, "-m", "rlbr.cli", "sweep", str(spec), "--out", str(out),
                "--max-parallel", "1"]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    wait_for_checkpoint(first, proc)
+    _wait_for(first / "checkpoint" / "checkpoint.json", proc, 120)
     proc.send_signal(signal.SIGTERM)
     log = proc.communicate(timeout=60)[0]
     assert proc.returncode == 128 + signal.SIGTERM, log
@@ -283,7 +268,7 @@ def test_slurm_sweep_requeues_and_completes(tmp_path, slurm_cluster):
                              "--executor", "slurm"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
-        wait_for_checkpoint(first, proc, on_timeout=lambda: subprocess.run(
+        _wait_for(first / "checkpoint" / "checkpoint.json", proc, 120, lambda: subprocess.run(
             ["squeue", "--name=rlbr-slurm-test", "-o", "%i %T %R"], capture_output=True,
             text=True, check=False).stdout)
         subprocess.run(["scancel", "--signal=USR2", "--name=rlbr-slurm-test"], check=True)

@@ -136,24 +136,24 @@ def _cli(args: list[str], cwd: Path) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240) -> None:
-    deadline = time.time() + timeout
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240,
+              detail=lambda: "") -> None:
+    """Wait until `path` exists; fail with the process's output if it exits first or the time
+    runs out (then it is killed first, so that reading its output cannot hang), with
+    `detail()` added."""
+    deadline = time.monotonic() + timeout
     while not path.exists():
-        assert proc.poll() is None, proc.communicate()
-        assert time.time() < deadline, f"{path} never appeared"
+        if proc.poll() is not None:
+            pytest.fail(f"the process exited ({proc.returncode}) first:\n{proc.communicate()}")
+        if time.monotonic() > deadline:
+            found = detail()
+            proc.kill()
+            pytest.fail(f"no {path} after {timeout:.0f} s; {found}\n{proc.communicate()}")
         time.sleep(0.05)
 
 
 def _has_row(csv_path: Path, env_step: int) -> bool:
     return csv_path.exists() and f"\n{env_step}," in csv_path.read_text()
-
-
-def _wait_for_row(csv_path: Path, env_step: int, proc: subprocess.Popen) -> None:
-    deadline = time.time() + 240
-    while not _has_row(csv_path, env_step):
-        assert proc.poll() is None, proc.communicate()
-        assert time.time() < deadline, f"{csv_path} never reached step {env_step}"
-        time.sleep(0.01)
 
 
 def _error_line(capsys) -> str:

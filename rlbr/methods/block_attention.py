@@ -36,7 +36,7 @@ def bucket(n: int) -> int:
     """The padded length of a list of n tiles: n rounded up to a multiple of an eighth of the
     power of two below it (at most 1/8 more; eight compilations per doubling at most, and one
     where every batch lists the same tiles, as windows of whole episodes of one length do)."""
-    step = max(1 << max(n.bit_length() - 4, 0), 1)
+    step = 1 << max(n.bit_length() - 4, 0)
     return max(-(-n // step) * step, 1)
 
 
