@@ -2,10 +2,11 @@
 # Starts, or continues, the CPU-scale campaign in the background: one sweep chain per core,
 # niced, so that foreground work stays responsive; finished runs are committed every 5 minutes
 # (benchmarks/commit_runs.sh), and a rerun skips them.
-#   core 0: Table A (experiments/cpu-table-a.yaml, 96 runs)
-#   core 1: Table B (experiments/cpu-table-b.yaml, 48 runs), then the bag-reward sweeps
-#           (experiments/bag-reward.yaml, bag-reward-max.yaml, 33 runs); beside them the 12 sbx
-#           peer runs (benchmarks/peer, its own venv; unfinished ones start over).
+#   core 0: Table A (experiments/cpu-table-a.yaml, 96 runs); beside it the 12 sbx peer runs
+#           (benchmarks/peer, its own venv; unfinished ones start over).
+#   core 1: the bag-reward sweeps (experiments/bag-reward.yaml, bag-reward-max.yaml, 33 runs),
+#           then Table B (experiments/cpu-table-b.yaml, 48 runs), whose rbt runs on whole
+#           1000-step episodes are the campaign's dearest.
 # Usage: bash benchmarks/campaign.sh [CODE]
 # CODE is a checkout whose rlbr runs the sweeps (default: this one). A frozen copy keeps edits
 # here from reaching running runs: git worktree add --detach /tmp/campaign HEAD.
@@ -22,11 +23,11 @@ sweep() {  # core spec out
 cd "$code"
 nohup setsid bash -c "$(sweep 0 cpu-table-a.yaml "$results/cpu-tables/table-a")" \
   > "$logs/core0.log" 2>&1 &
-nohup setsid bash -c "$(sweep 1 cpu-table-b.yaml "$results/cpu-tables/table-b"); \
-  $(sweep 1 bag-reward.yaml "$results/bag-reward"); \
-  $(sweep 1 bag-reward-max.yaml "$results/bag-reward")" > "$logs/core1.log" 2>&1 &
+nohup setsid bash -c "$(sweep 1 bag-reward.yaml "$results/bag-reward"); \
+  $(sweep 1 bag-reward-max.yaml "$results/bag-reward"); \
+  $(sweep 1 cpu-table-b.yaml "$results/cpu-tables/table-b")" > "$logs/core1.log" 2>&1 &
 if [ -x "$repo/benchmarks/peer/.venv/bin/python" ]; then
-  nohup setsid nice -n 10 taskset -c 1 "$repo/benchmarks/peer/.venv/bin/python" \
+  nohup setsid nice -n 10 taskset -c 0 "$repo/benchmarks/peer/.venv/bin/python" \
     "$repo/benchmarks/peer/sbx_sac.py" --env Hopper-v5 Walker2d-v5 HalfCheetah-v5 Ant-v5 \
     --seeds 0 1 2 --steps 100000 --out "$results/cpu-tables/peer" > "$logs/peer.log" 2>&1 &
 else
