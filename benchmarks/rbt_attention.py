@@ -1,13 +1,16 @@
-"""What does block attention save in rbt's gradient step (RBTConfig.attention_tile)?
+"""What do block and chunked causal attention save in rbt's gradient step?
 
 Times rbt's jitted update (20 gradient steps a call, its default model) with dense attention
-(`attention_tile=0`) and with block attention forced on (whatever BLOCK_BELOW would choose), on
-the same batches in one process, for three layouts:
+(`attention_chunk=0`, no tile list), with chunked causal attention (RBTConfig.attention_chunk,
+the default on rows of over 512 tokens without a tile list) and with block attention forced on
+(RBTConfig.attention_tile, whatever BLOCK_BELOW would choose), on the same batches in one
+process, for three layouts:
 
 - `packed`: the rows rlbr.offline packs for the generated log of benchmarks/offline_fit.py
   (48k steps, episodes of 20-996 steps, fixed:1000 bags: 2 rows of 1000 steps a step);
 - `episodes`: 16 windows alone of whole 1000-step episodes (`traj` bags on DeepMind Control);
-- `short`: 16 windows alone of 100 steps (fixed:100 bags), where dense attention is kept.
+- `short`: 16 windows alone of 100 steps (fixed:100 bags), where dense attention is kept
+  (its rows are one chunk: `chunked` is dense there).
 
     taskset -c 0 python benchmarks/rbt_attention.py --out benchmarks/results/offline/attention.json
 """
@@ -88,11 +91,14 @@ def main() -> None:
                "dense_tiles": rows * (-(-2 * method.window // config.attention_tile)) ** 2,
                "default_uses_block": chosen}
         learner = method.learner
-        for label, batch in (("dense", dense), ("block", block)):
-            first, per_step = seconds_per_step(learner, batch, args.repeats)
+        dense_learner = learner.replace(model=learner.model.clone(attention_chunk=0))
+        for label, model, batch in (("dense", dense_learner, dense), ("chunked", learner, dense),
+                                    ("block", learner, block)):
+            first, per_step = seconds_per_step(model, batch, args.repeats)
             row[f"{label}_first_call_s"] = round(first, 2)
             row[f"{label}_s_per_step"] = round(per_step, 4)
-        row["speedup"] = round(row["dense_s_per_step"] / row["block_s_per_step"], 2)
+        for label in ("chunked", "block"):
+            row[f"{label}_speedup"] = round(row["dense_s_per_step"] / row[f"{label}_s_per_step"], 2)
         results[name] = row
         print(name, json.dumps(row), flush=True)
     if args.out:

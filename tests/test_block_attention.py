@@ -68,17 +68,25 @@ def test_block_attention_is_dense_masked_attention(tile):
     """On every real query (padded ones are never read), in value and in gradient; 45 steps give
     90 tokens, not a multiple of either tile."""
     segment, mask = packed_rows(2, 45, seed=1)
-    rng = np.random.default_rng(0)
-    q, k, v = (jnp.asarray(rng.normal(size=(2, 90, 2, 8)), jnp.float32) for _ in range(3))
-    real = np.repeat(mask, 2, 1)
     pairs = jnp.asarray(tile_pairs(segment, mask, tile))
-    block = lambda q, k, v: block_attention(q, k, v, pairs=pairs, tile=tile,
-                                            segment=jnp.repeat(segment, 2, 1), real=real)
+    assert_dense_masked_attention(
+        lambda q, k, v, **tokens: block_attention(q, k, v, pairs=pairs, tile=tile, **tokens),
+        segment, mask)
+
+
+def assert_dense_masked_attention(attend, segment: np.ndarray, mask: np.ndarray) -> None:
+    """attend(q, k, v, segment=, real=) (per token) equals dense masked attention on every real
+    query of random q, k, v (2 heads of 8), in value and in the gradient of a random weighting."""
+    rng = np.random.default_rng(0)
+    shape = (*segment.shape[:1], 2 * segment.shape[1], 2, 8)
+    q, k, v = (jnp.asarray(rng.normal(size=shape), jnp.float32) for _ in range(3))
+    real = np.repeat(mask, 2, 1)
+    given = lambda q, k, v: attend(q, k, v, segment=jnp.repeat(segment, 2, 1), real=real)
     dense = lambda q, k, v: nn.dot_product_attention(
         q, k, v, mask=jnp.asarray(dense_mask(segment, mask))[:, None])
-    np.testing.assert_allclose(block(q, k, v)[real], dense(q, k, v)[real], atol=1e-5)
+    np.testing.assert_allclose(given(q, k, v)[real], dense(q, k, v)[real], atol=1e-5)
     weights = jnp.asarray(rng.normal(size=q.shape), jnp.float32) * real[:, :, None, None]
-    for a, b in zip(jax.grad(lambda *x: (block(*x) * weights).sum(), (0, 1, 2))(q, k, v),
+    for a, b in zip(jax.grad(lambda *x: (given(*x) * weights).sum(), (0, 1, 2))(q, k, v),
                     jax.grad(lambda *x: (dense(*x) * weights).sum(), (0, 1, 2))(q, k, v),
                     strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5)

@@ -22,6 +22,9 @@ segment mask does the same between windows packed into one row: the model has no
 input but the timestep, so a window's outputs are the same packed or alone. Given the list of
 open tiles (`pairs`), the GPT blocks compute only those (rlbr.methods.block_attention): a row
 of many short windows then costs about what its windows cost alone, not its full length squared.
+Without it, long rows (whole 1000-step episodes) take chunked causal attention
+(rlbr.methods.causal_attention), which skips the keys after each chunk of queries and keeps each
+chunk's scores small enough for the cache.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from rlbr.methods.block_attention import block_attention
+from rlbr.methods.causal_attention import causal_attention
 
 BIG_NEG = -1e9
 """Finite logit for masked keys: a row with no real key (an all-padding window) stays finite."""
@@ -96,6 +100,11 @@ class RewardBagTransformer(nn.Module):
     attention_tile: int = 128
     """Tokens per tile of block attention (rlbr.methods.block_attention), used when a call
     passes `pairs` built for this tile."""
+    attention_chunk: int = 512
+    """Without `pairs`, rows longer than this many tokens take chunked causal attention
+    (rlbr.methods.causal_attention), queries in chunks of this size, except while dropout
+    trains (it has no attention dropout); their bidirectional layer runs one row at a time, so
+    that its scores stay in the cache too. 0: always dense."""
 
     @nn.compact
     def __call__(self, obs, action, timestep, mask, segment=None, deterministic: bool = True,
@@ -116,17 +125,21 @@ class RewardBagTransformer(nn.Module):
         a = nn.Dense(d, name="action_embed")(action) + time
         x = jnp.stack([s, a], axis=2).reshape(batch, 2 * length, d)  # s_0, a_0, s_1, a_1, ...
         x = nn.Dropout(self.dropout, deterministic=deterministic)(nn.LayerNorm()(x))
-        if pairs is None:
+        tokens = dict(segment=jnp.repeat(segment, 2, axis=1), real=jnp.repeat(mask, 2, axis=1))
+        long_rows = bool(self.attention_chunk) and 2 * length > self.attention_chunk
+        dropping = self.dropout > 0 and not deterministic
+        attn_mask = None
+        if pairs is not None:
+            if dropping:
+                raise ValueError("block attention has no attention dropout: train with dropout 0")
+            attend = functools.partial(block_attention, pairs=pairs, tile=self.attention_tile,
+                                       **tokens)
+        elif long_rows and not dropping:
+            attend = functools.partial(causal_attention, chunk=self.attention_chunk, **tokens)
+        else:
             causal = jnp.tril(jnp.ones((2 * length, 2 * length), bool))
             token_same = jnp.repeat(jnp.repeat(same, 2, axis=1), 2, axis=2)
             attn_mask, attend = (causal[None] & token_same)[:, None], None
-        else:
-            if self.dropout > 0 and not deterministic:
-                raise ValueError("block attention has no attention dropout: train with dropout 0")
-            attn_mask = None
-            attend = functools.partial(block_attention, pairs=pairs, tile=self.attention_tile,
-                                       segment=jnp.repeat(segment, 2, axis=1),
-                                       real=jnp.repeat(mask, 2, axis=1))
         for _ in range(self.layers):
             x = Block(d, self.heads, self.mlp_ratio, self.dropout)(x, attn_mask, deterministic,
                                                                    attend)
@@ -141,14 +154,13 @@ class RewardBagTransformer(nn.Module):
         if self.bidirectional:
             q, k, v = jnp.split(nn.Dense(2 * d + 1, name="reward_qkv")(g), [d, 2 * d], axis=-1)
             temperature = math.sqrt(d) if self.reward_temperature is None else self.reward_temperature
-            logits = jnp.einsum("bqd,bkd->bqk", q, k) / temperature
             bias = self.param("self_bias", nn.initializers.constant(self.self_bias), ())
-            logits = logits + bias * jnp.eye(length)
-            logits = jnp.where(same, logits, BIG_NEG)
-            attention = jax.nn.softmax(logits, axis=-1)
-            reward = jnp.einsum("bqk,bk->bq", attention, v[..., 0])
-            # Σ_l α_tl (h_l·w + b) = (Σ_l α_tl h_l)·w + b, as the attention weights sum to 1.
-            features = jnp.einsum("bqk,bkf->bqf", attention, g) if readout_input else None
+            mix = functools.partial(_mix, bias=bias, temperature=temperature)
+            inputs = (q, k, v[..., 0], same, g if readout_input else None)
+            if long_rows:  # one row at a time, each row's scores recomputed for the gradient
+                reward, features = jax.lax.map(lambda x: jax.checkpoint(mix)(*x), inputs)
+            else:
+                reward, features = mix(*inputs)
         else:
             features = nn.relu(nn.Dense(max(d // 2, 1), name="reward_hidden")(g))
             reward = nn.Dense(1, name="reward_out")(features)[..., 0]
@@ -157,6 +169,18 @@ class RewardBagTransformer(nn.Module):
             features = jnp.concatenate([features, g], -1) if readout_input else None
         next_obs = nn.Dense(self.obs_dim, name="state_head")(h) if self.state_head else None
         return (reward, next_obs, features) if readout_input else (reward, next_obs)
+
+
+def _mix(q, k, v, same, g, *, bias, temperature):
+    """The bidirectional layer on (..., W, ·) inputs: (r̂, the readout features or None).
+    r̂_t = Σ_l softmax_l(q_t·k_l / temperature + bias [l = t]) v_l over the steps `same` allows."""
+    logits = jnp.einsum("...qd,...kd->...qk", q, k) / temperature
+    logits = jnp.where(same, logits + bias * jnp.eye(q.shape[-2]), BIG_NEG)
+    attention = jax.nn.softmax(logits, axis=-1)
+    reward = jnp.einsum("...qk,...k->...q", attention, v)
+    # Σ_l α_tl (h_l·w + b) = (Σ_l α_tl h_l)·w + b, as the attention weights sum to 1.
+    features = None if g is None else jnp.einsum("...qk,...kf->...qf", attention, g)
+    return reward, features
 
 
 def with_readout(params: dict, bidirectional: bool, weight: jax.Array, bias: jax.Array) -> dict:

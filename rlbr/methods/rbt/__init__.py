@@ -16,7 +16,9 @@ next-state loss), and SAC trains on r̂. Departures from the authors' code, all 
   it), as with fixed bags the timestep tells a step's place in its bag;
 - ours, speed only: short windows may be packed several to a row (`pack`), and a gradient step
   on such rows computes attention on the open tiles of the mask only (`attention_tile`,
-  rlbr.methods.block_attention); both leave every window's outputs as they are alone.
+  rlbr.methods.block_attention); both leave every window's outputs as they are alone. Long
+  rows otherwise take chunked causal attention (`attention_chunk`,
+  rlbr.methods.causal_attention), the dense outputs up to rounding.
 
 Modules, one job each: config.py (RBTConfig, PAPER), learner.py (the pure-JAX learner: state,
 losses, update, forward pass), readout.py (the least-squares readout solve), windows.py

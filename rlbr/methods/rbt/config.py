@@ -146,6 +146,15 @@ class RBTConfig:
     whose causal mask closes only about half of their tiles, keep dense attention, so training
     runs on environments are unchanged. Dense with dropout (block attention has no attention
     dropout; the paper profile) or micro-batches; 0: always dense."""
+    attention_chunk: int = 512
+    """Chunked causal attention on rows longer than this many tokens (two a step) that block
+    attention does not take (ours; rlbr.methods.causal_attention): each chunk of this many
+    queries is scored only against the keys at or before it, one row at a time, so the scores
+    stay small enough for the cache and half of a long row's are never computed; the outputs are
+    the dense ones up to rounding. On windows of whole 1000-step episodes (`traj` bags on
+    DeepMind Control) a gradient step runs faster (benchmarks/results/speed/); windows of 256
+    steps or fewer (e.g. `fixed:100`) stay dense. Dense while dropout trains (no attention
+    dropout); 0: always dense."""
     micro_batches: int = 1
     """Each gradient step's windows go through the model in this many sequential slices whose
     gradients add up to the whole batch's (ours): activation memory falls n-fold, which lets the

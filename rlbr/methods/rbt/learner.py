@@ -95,7 +95,8 @@ class RBTLearner(struct.PyTreeNode):
             max_timestep=config.max_episode_steps, bidirectional=bidirectional,
             state_head=state_head, reward_temperature=config.reward_temperature,
             self_bias=config.self_bias, time_embedding=config.time_embedding,
-            step_inputs=config.step_inputs, attention_tile=config.attention_tile)
+            step_inputs=config.step_inputs, attention_tile=config.attention_tile,
+            attention_chunk=config.attention_chunk)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                             jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool),
