@@ -142,10 +142,10 @@ class RBTConfig:
     compute attention on tiles of this many tokens, only those the causal, per-window mask
     leaves open, when that is under `BLOCK_BELOW` of the dense cost; the loss and its gradient
     are the dense ones up to rounding. It pays on long rows of packed short windows (logged data
-    of short and long episodes: 1.6-2.9x a gradient step, benchmarks/results/offline); windows alone,
-    whose causal mask closes only about half of their tiles, keep dense attention, so training
-    runs on environments are unchanged. Dense with dropout (block attention has no attention
-    dropout; the paper profile) or micro-batches; 0: always dense."""
+    of short and long episodes: 1.6-2.9x a gradient step, benchmarks/results/offline). Windows
+    alone, whose causal mask closes only about half of their tiles, never take it (long ones
+    take chunked attention, `attention_chunk`). Not with dropout (block attention has no
+    attention dropout; the paper profile) or micro-batches; 0: never."""
     attention_chunk: int = 512
     """Chunked causal attention on rows longer than this many tokens (two a step) that block
     attention does not take (ours; rlbr.methods.causal_attention): each chunk of this many
