@@ -62,3 +62,15 @@ def test_the_model_on_long_windows_gives_the_dense_outputs(monkeypatch):
     for a, b in zip(jax.tree.leaves(jax.grad(loss(model))(params)),
                     jax.tree.leaves(jax.grad(loss(dense_model))(params)), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_rbt_chunks_attention_on_a_cpu_only(monkeypatch):
+    """Rows one at a time pay on a CPU's cache; on an accelerator the model stays dense."""
+    from test_rbt import TINY
+
+    from rlbr.methods.rbt import RBTLearner
+
+    make = lambda: RBTLearner.create(jax.random.key(0), OBS, ACT, TINY).model.attention_chunk
+    assert make() == TINY.attention_chunk > 0
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert make() == 0

@@ -154,7 +154,8 @@ class RBTConfig:
     the dense ones up to rounding. On windows of whole 1000-step episodes (`traj` bags on
     DeepMind Control) a gradient step runs faster (benchmarks/results/speed/); windows of 256
     steps or fewer (e.g. `fixed:100`) stay dense. Dense while dropout trains (no attention
-    dropout); 0: always dense."""
+    dropout), on accelerators (its rows go one at a time, which would leave a GPU idle; not
+    measured there) and with 0."""
     micro_batches: int = 1
     """Each gradient step's windows go through the model in this many sequential slices whose
     gradients add up to the whole batch's (ours): activation memory falls n-fold, which lets the

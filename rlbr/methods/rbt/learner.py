@@ -89,6 +89,7 @@ class RBTLearner(struct.PyTreeNode):
                bidirectional: bool = True, state_head: bool = True) -> RBTLearner:
         """Eager, not jitted: a jitted init inlines one PRNG program per parameter, which takes
         longer to compile than the eager ops (shared by every variant) take to run."""
+        # chunked attention goes row by row: it pays on a CPU's cache, and would idle a GPU
         model = RewardBagTransformer(
             obs_dim=obs_dim, width=config.width, layers=config.layers, heads=config.heads,
             mlp_ratio=config.mlp_ratio, dropout=config.dropout,
@@ -96,7 +97,7 @@ class RBTLearner(struct.PyTreeNode):
             state_head=state_head, reward_temperature=config.reward_temperature,
             self_bias=config.self_bias, time_embedding=config.time_embedding,
             step_inputs=config.step_inputs, attention_tile=config.attention_tile,
-            attention_chunk=config.attention_chunk)
+            attention_chunk=config.attention_chunk if jax.default_backend() == "cpu" else 0)
         key, init_key = jax.random.split(key)
         params = model.init(init_key, jnp.zeros((1, 1, obs_dim)), jnp.zeros((1, 1, act_dim)),
                             jnp.zeros((1, 1), jnp.int32), jnp.ones((1, 1), bool),
