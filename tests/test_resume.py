@@ -18,7 +18,7 @@ from tensorboardX.proto import event_pb2
 from rlbr.cli import main
 from rlbr.errors import RlbrError
 from rlbr.train.loop import train
-from rlbr.train.rundir import read_csv, run_path
+from rlbr.train.rundir import read_csv, run_path, scalars
 from test_train import _cli, _error_line, _flags, _has_row, run_dir, tiny
 
 VOLATILE = ("wall_s", "steps_per_s")
@@ -39,6 +39,14 @@ def tensorboard_scalars(directory: Path) -> list[tuple[str, int, float]]:
                 if value.tag.rpartition("/")[2] not in VOLATILE:
                     found.append((value.tag, event.step, value.simple_value))
     return sorted(found)
+
+
+def test_an_undefined_metric_stays_in_the_csv_only():
+    """A nan (Pearson r while the true step reward is constant) and an empty cell reach neither
+    TensorBoard nor W&B, which warn on a nan; the other values do."""
+    row = {"env_step": "3000", "wall_s": "1.5", "rbt_loss": "0.25", "recovery_pearson": "nan",
+           "recovery_bag_error": "66.8", "q": ""}
+    assert scalars("train", row) == {"train/rbt_loss": 0.25, "train/recovery_bag_error": 66.8}
 
 
 def logs(directory: Path) -> dict:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import platform
 import shutil
@@ -137,10 +138,13 @@ def read_csv(path: Path) -> list[dict[str, str]]:
 
 
 def scalars(kind: str, row: dict[str, str]) -> dict[str, float]:
-    """The TensorBoard and W&B scalars of one row of eval.csv (kind "eval") or train.csv."""
+    """The TensorBoard and W&B scalars of one row of eval.csv (kind "eval") or train.csv. An
+    undefined value (nan, e.g. recovery_pearson while the true step reward is constant, as in a
+    sparse task before its first success) stays in the CSV only."""
     if kind == "eval":
         return {"eval/return": float(row["return_mean"])}
-    return {f"train/{k}": float(v) for k, v in row.items() if k not in ("env_step", "wall_s") and v}
+    values = {f"train/{k}": float(v) for k, v in row.items() if k not in ("env_step", "wall_s") and v}
+    return {k: v for k, v in values.items() if not math.isnan(v)}
 
 
 class ScalarLog:
