@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_block_attention import assert_dense_masked_attention, packed_rows
-from test_rbt import ACT, OBS
+from test_rbt import ACT, OBS, TINY
 
 from rlbr.methods.causal_attention import causal_attention
+from rlbr.methods.rbt import RBTLearner
 from rlbr.methods.transformer import RewardBagTransformer
 
 
@@ -53,6 +54,7 @@ def test_the_model_on_long_windows_gives_the_dense_outputs(monkeypatch):
     real = np.asarray(inputs["mask"])
     for a, b in zip(chunked, dense, strict=True):  # r̂, ŝ and the readout features
         np.testing.assert_allclose(np.asarray(a)[real], np.asarray(b)[real], rtol=1e-4, atol=1e-5)
+
     def loss(m):
         def on_real_steps(p):
             reward, next_obs = m.apply(p, **inputs)
@@ -66,10 +68,6 @@ def test_the_model_on_long_windows_gives_the_dense_outputs(monkeypatch):
 
 def test_rbt_chunks_attention_on_a_cpu_only(monkeypatch):
     """Rows one at a time pay on a CPU's cache; on an accelerator the model stays dense."""
-    from test_rbt import TINY
-
-    from rlbr.methods.rbt import RBTLearner
-
     make = lambda: RBTLearner.create(jax.random.key(0), OBS, ACT, TINY).model.attention_chunk
     assert make() == TINY.attention_chunk > 0
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")

@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 BIG_NEG = -1e9
-"""Finite logit for closed pairs (as the dense layer's)."""
+"""Finite logit for closed pairs, shared by every attention of the Reward Bag Transformer
+(dense, block, chunked): a row with no open key (an all-padding window) stays finite."""
 
 
 def bucket(n: int) -> int:

@@ -21,8 +21,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-BIG_NEG = -1e9
-"""Finite logit for closed pairs (as the dense layer's)."""
+from rlbr.methods.block_attention import BIG_NEG
 
 
 def _rows(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:

@@ -36,11 +36,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from rlbr.methods.block_attention import block_attention
+from rlbr.methods.block_attention import BIG_NEG, block_attention
 from rlbr.methods.causal_attention import causal_attention
-
-BIG_NEG = -1e9
-"""Finite logit for masked keys: a row with no real key (an all-padding window) stays finite."""
 
 
 class Block(nn.Module):
