@@ -110,8 +110,8 @@ profile: paper
     assert load_sweep(path, steps=10_000).runs[0].config == small
 
 
-CPU_SPECS = ("cpu-example", "reward-norm", "bag-reward", "bag-reward-max", "cpu-table-a",
-             "cpu-table-b", "learning-pendulum", "learning-hopper", "learning-walker")
+CPU_SPECS = ("cpu-example", "reward-norm", "bag-reward", "bag-reward-max", "bag-reward-sum",
+             "cpu-table-a", "cpu-table-b", "learning-pendulum", "learning-hopper", "learning-walker")
 
 
 def test_paper_specs_parse(tmp_path, monkeypatch):
@@ -121,6 +121,7 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
                 "fixed-length": 8 * 7 * 7 * 6, "ablation": 4 * 4 * 6, "sensitivity": 3 * 3 * 3,
                 "case-study": 1, "sparse-baselines": 2 * 4 * 6, "cpu-example": 2 * 2 * 4 * 2,
                 "reward-norm": 4 * 5 * 2, "bag-reward": 4 * 3 * 2, "bag-reward-max": 3 * 3,
+                "bag-reward-sum": 3,
                 "cpu-table-a": 4 * 8 * 3, "cpu-table-b": 2 * 8 * 3, "learning-pendulum": 10 * 5, "learning-hopper": 10 * 5,
                 "learning-walker": 5 * 5}
     specs = sorted((REPO / "experiments").glob("*.yaml"))
