@@ -53,6 +53,7 @@ def train_config(args: list[str]):
                         description=TRAIN_DESCRIPTION, config=(tyro.conf.FlagCreatePairsOff,))
 
     config = parse(apply_profile(TrainConfig(), _profile_of(args)))
+    _refuse_unread_sections(args, config.method)
     spec = run_path(config.out, config.env, config.bags, config.method, config.seed) / "spec.json"
     if config.resume and spec.exists():
         import json
@@ -61,6 +62,26 @@ def train_config(args: list[str]):
         switches = {name: False for name in ("resume", "no_progress", "wandb")}  # flags turn on
         config = parse(dataclasses.replace(saved, out=config.out, **switches))
     return config
+
+
+def _refuse_unread_sections(args: list[str], method: str) -> None:
+    """A flag of another method's section (--rbt.layers 4 with --method uniform) would be ignored
+    without a word, and the run taken for one of that method: refuse it. A method that is not
+    registered when the flags are parsed (MODULE:NAME) is not checked."""
+    import re
+
+    from rlbr.errors import RlbrError
+    from rlbr.methods import METHODS
+    from rlbr.train.config import METHOD_SECTIONS, uses_section
+
+    if method not in METHODS:
+        return
+    for arg in args:
+        flag = re.match(r"--(\w+)\.[\w-]+", arg)
+        if flag and flag.group(1) in METHOD_SECTIONS and not uses_section(method, flag.group(1)):
+            readers = [name for name, cls in METHODS.items() if cls.section == flag.group(1)]
+            raise RlbrError(f"{flag.group(0)} is a setting of {', '.join(readers)}, and --method "
+                            f"{method} does not read it: give --method {readers[0]} or drop the flag")
 
 
 def train_help(args: list[str]) -> str:

@@ -165,13 +165,13 @@ def test_uniform_labels_each_step_with_the_constant_of_the_aggregate(aggregate):
 
 TINY = ["--env", "Pendulum-v1", "--bags", "fixed:25", "--steps", "400", "--start-steps", "200",
         "--update-every", "50", "--eval-every", "400", "--eval-episodes", "1", "--log-every", "200",
-        "--sac.hidden-dims", "32", "32", "--sac.batch-size", "64", "--lrr.hidden-dims", "32", "32",
-        "--no-progress"]
+        "--sac.hidden-dims", "32", "32", "--sac.batch-size", "64", "--no-progress"]
 
 
 @pytest.mark.parametrize("aggregate", ["mean", "discounted:0.99"])
 def test_lrr_trains_end_to_end_and_the_buffer_stores_the_aggregate(aggregate, tmp_path):
-    args = ["train", "--method", "lrr", "--bag-reward", aggregate, "--out", str(tmp_path), *TINY]
+    args = ["train", "--method", "lrr", "--bag-reward", aggregate, "--out", str(tmp_path), *TINY,
+            "--lrr.hidden-dims", "32", "32"]
     assert main(args) == 0
     run = tmp_path / "Pendulum-v1" / "fixed_25" / "lrr" / "seed0"
     assert "nan" not in (run / "train.csv").read_text().splitlines()[-1]

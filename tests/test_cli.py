@@ -20,10 +20,14 @@ BAD = [
     (["--sac.actor-lr", "0"], "--sac.actor-lr must be positive"),
     (["--sac.batch-size", "0"], "--sac.batch-size must be positive"),
     (["--sac.hidden-dims", "0", "32"], "--sac.hidden-dims takes positive sizes, got 0 32"),
-    (["--rbt.dropout", "nan"], "--rbt.dropout must be a finite number"),
-    (["--rrd.recovery-every", "-3"], "--rrd.recovery-every must not be negative"),
+    (["--method", "rbt", "--rbt.dropout", "nan"], "--rbt.dropout must be a finite number"),
+    (["--method", "rrd", "--rrd.recovery-every", "-3"], "--rrd.recovery-every must not be negative"),
     (["--method", "no_such_module:mine"], "--method no_such_module:mine: cannot import"),
     (["--method", "nope"], "unknown method 'nope'; choose from oracle, sac, uniform"),
+    (["--method", "uniform", "--rbt.layers", "4"],
+     "--rbt.layers is a setting of rbt, rbt-nobidir, rbt-nostate, rbt-none, and --method uniform "
+     "does not read it: give --method rbt or drop the flag"),
+    (["--method", "rrd-unbiased", "--hc.reg-coef=5"], "--hc.reg-coef is a setting of hc"),
 ]
 
 

@@ -134,8 +134,8 @@ def test_a_finished_run_extended_ends_where_the_longer_run_ends(tmp_path):
 
 def test_resume_refuses_a_flag_that_differs_from_the_run(tmp_path, capsys):
     """`--resume` keeps the run's config: a flag given with another value is refused, naming it;
-    flags left out take the run's values; how a run is shown and saved may change. Sections of
-    methods other than the run's are never read (spec.json does not hold them): not compared."""
+    flags left out take the run's values; how a run is shown and saved may change. A flag of a
+    section the run's method does not read is refused as it is without --resume."""
     flags = _flags(tmp_path, **{"--steps": "300"})
     assert main(["train", *flags, "--sac.gamma", "0.95"]) == 0
     directory = run_dir(tiny(tmp_path, steps=300))
@@ -145,13 +145,13 @@ def test_resume_refuses_a_flag_that_differs_from_the_run(tmp_path, capsys):
     for changed, named in ((["--sac.gamma", "0.9"], "--sac.gamma 0.9 differs from the run's 0.95"),
                            (["--profile", "paper"], "--profile paper differs"),
                            (["--bag-reward", "mean"],
-                            "--bag-reward mean differs from the run's sum")):
+                            "--bag-reward mean differs from the run's sum"),
+                           (["--rbt.width", "8"], "--rbt.width is a setting of rbt")):
         assert main(["train", *flags, "--resume", *changed]) == 2
         assert named in _error_line(capsys)
         assert {p.name: p.read_bytes() for p in directory.iterdir() if p.is_file()} == before
     at = flags.index("--sac.hidden-dims")  # left out: the run's own (32, 32) and 0.95 are kept
-    same = [*flags[:at], *flags[at + 3:], "--checkpoint-every", "50", "--rbt.width", "8",
-            "--resume"]
+    same = [*flags[:at], *flags[at + 3:], "--checkpoint-every", "50", "--resume"]
     assert main(["train", *same]) == 0
     assert json.loads((directory / "summary.json").read_text())["status"] == "finished"
     assert json.loads((directory / "spec.json").read_text())["config"]["sac"]["gamma"] == 0.95
