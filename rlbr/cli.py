@@ -65,23 +65,14 @@ def train_config(args: list[str]):
 
 
 def _refuse_unread_sections(args: list[str], method: str) -> None:
-    """A flag of another method's section (--rbt.layers 4 with --method uniform) would be ignored
-    without a word, and the run taken for one of that method: refuse it. A method that is not
-    registered when the flags are parsed (MODULE:NAME) is not checked."""
     import re
 
-    from rlbr.errors import RlbrError
-    from rlbr.methods import METHODS
-    from rlbr.train.config import METHOD_SECTIONS, uses_section
+    from rlbr.train.config import refuse_unread_section
 
-    if method not in METHODS:
-        return
     for arg in args:
         flag = re.match(r"--(\w+)\.[\w-]+", arg)
-        if flag and flag.group(1) in METHOD_SECTIONS and not uses_section(method, flag.group(1)):
-            readers = [name for name, cls in METHODS.items() if cls.section == flag.group(1)]
-            raise RlbrError(f"{flag.group(0)} is a setting of {', '.join(readers)}, and --method "
-                            f"{method} does not read it: give --method {readers[0]} or drop the flag")
+        if flag:
+            refuse_unread_section(method, flag.group(1), flag.group(0))
 
 
 def train_help(args: list[str]) -> str:

@@ -26,7 +26,7 @@ BAD = [
     (["--method", "nope"], "unknown method 'nope'; choose from oracle, sac, uniform"),
     (["--method", "uniform", "--rbt.layers", "4"],
      "--rbt.layers is a setting of rbt, rbt-nobidir, rbt-nostate, rbt-none, and --method uniform "
-     "does not read it: give --method rbt or drop the flag"),
+     "does not read it: give --method rbt or drop it"),
     (["--method", "rrd-unbiased", "--hc.reg-coef=5"], "--hc.reg-coef is a setting of hc"),
 ]
 

@@ -67,7 +67,9 @@ def with_explicit_bags(a: dict) -> dict:
 
 
 def redistribute(args, capsys) -> tuple[int, str, str]:
-    rc = main(["redistribute", *args, "--steps", "2", *TINY_SET])
+    """`rlbr redistribute ARGS` for 2 gradient steps, the rbt variants made tiny."""
+    method = args[args.index("--method") + 1]
+    rc = main(["redistribute", *args, "--steps", "2", *(TINY_SET if "rbt" in method else [])])
     out, err = capsys.readouterr()
     return rc, out, err
 
@@ -270,7 +272,9 @@ def test_refused_methods_and_outputs(tmp_path, capsys, minari_log):
     for args, words in (
             (["--method", "hc", "--out", str(tmp_path / "o.npz")], "rlbr redistribute fits"),
             (["--method", "uniform", "--out", str(tmp_path / "o.txt")], "ending in .npz"),
-            (["--method", "uniform", "--out", "minari:rlbr-test/log-v0"], "already exists")):
+            (["--method", "uniform", "--out", "minari:rlbr-test/log-v0"], "already exists"),
+            (["--method", "rrd", "--set", "rbt.lr=1e-3", "--out", str(tmp_path / "o.npz")],
+             "--set rbt.lr=1e-3 is a setting of rbt, rbt-nobidir")):
         rc, _, err = redistribute([*log, *args], capsys)
         assert rc == 2 and words in err and err.count("\n") == 1, err
     assert not (tmp_path / "o.npz").exists()

@@ -108,7 +108,7 @@ def write_minari(name: str, data: LoggedData, reward: np.ndarray, method: str) -
 
 
 def cmd_redistribute(args: list[str]) -> int:
-    from rlbr.train.config import with_assignment
+    from rlbr.train.config import refuse_unread_section, with_assignment
 
     opts = parser().parse_args(args)
     if opts.method not in offline_methods():
@@ -116,6 +116,7 @@ def cmd_redistribute(args: list[str]) -> int:
                         f"{', '.join(offline_methods())}")
     config = offline_config()
     for item in opts.set:
+        refuse_unread_section(opts.method, item.split(".", 1)[0], f"--set {item}")
         config = with_assignment(config, item)
     check_out(opts.out)
     data = load(opts.data, opts.bags, opts.seed)

@@ -218,6 +218,17 @@ def uses_section(method: str, section: str) -> bool:
     return section == "sac" or (method in METHODS and METHODS[method].section == section)
 
 
+def refuse_unread_section(method: str, section: str, given: str) -> None:
+    """A setting of another method's section (--rbt.layers 4 with --method uniform) would be
+    ignored without a word, and the run taken for one of that method: refuse it, naming the
+    setting as the user gave it (`given`). A method not registered yet (MODULE:NAME before its
+    import) is not checked."""
+    if method in METHODS and section in METHOD_SECTIONS and not uses_section(method, section):
+        readers = [name for name, cls in METHODS.items() if cls.section == section]
+        raise RlbrError(f"{given} is a setting of {', '.join(readers)}, and --method {method} "
+                        f"does not read it: give --method {readers[0]} or drop it")
+
+
 def recorded(config: TrainConfig) -> dict:
     """The config as spec.json records it: every run field, `sac`, and only the chosen method's
     own section (the other methods' sections take no part in the run)."""
