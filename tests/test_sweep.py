@@ -165,6 +165,9 @@ BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps
     (BASE.replace("[uniform]", "[uniform, rrd]") + "vary:\n  bag_reward: [mean, max]\n",
      "3: methods", "--bag-reward max: rrd assumes a weighted sum"),
     (BASE + "overrides: {bag_reward: median}\n", "6: overrides", "unknown bag reward 'median'"),
+    (BASE + "overrides:\n  rbt.layers: 4\n", "7: overrides.rbt.layers",
+     "no method of this sweep reads the rbt section (methods: uniform)"),
+    (BASE + "vary:\n  hc.reg_coef: [1, 5]\n", "7: vary.hc.reg_coef", "reads the hc section"),
     (BASE + "slurm:\n  partitionn: gpu\n", "7: slurm.partitionn", "unknown field"),
     (BASE + "envs: [Pendulum-v1\n", "7: ", "not valid YAML"),
 ])

@@ -14,6 +14,9 @@ The spec (design.md, "Sweep spec"):
     vary: {rbt.min_window: [100, 500]} # optional: a grid over fields; each value set gets its
                                        # own tree <out>/<field>=<value>,.../<env>/<bags>/...
     slurm: {time: 240, cpus: 4, gpus: 1, runs_per_job: 4}       # optional, see SlurmOptions
+
+A method section set under `overrides` or `vary` must be read by one of the spec's methods (a
+setting no run would read is a mistake, not a no-op).
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ import yaml
 
 from rlbr.errors import RlbrError
 from rlbr.experiments.sweep.grid import Run, SlurmOptions, Sweep, scaled
-from rlbr.train.config import PROFILES, TrainConfig, apply_profile, coerce, with_field
+from rlbr.train.config import (METHOD_SECTIONS, PROFILES, TrainConfig, apply_profile, coerce,
+                               with_field)
 
 REQUIRED = ("envs", "bags", "methods", "seeds", "steps")
 OPTIONAL = ("name", "profile", "overrides", "vary", "slurm")
@@ -144,6 +148,7 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
     envs = checked("envs", lambda env: make_env(env).close())
     bags = checked("bags", parse_bags)
     methods = checked("methods", get_method)
+    read_sections = {get_method(m).section for m, _ in methods}
     seeds = doc.items(top["seeds"][1], "seeds", int)
     for seed, node in seeds:
         if seed < 0:
@@ -175,6 +180,9 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
             raise doc.error(node, where, f"set by the grid: use the spec's key {GRID_FIELDS[field]!r}")
         if field in OWN_FIELDS:
             raise doc.error(node, where, "set by rlbr sweep itself")
+        if field in METHOD_SECTIONS and field not in read_sections:
+            raise doc.error(node, where, f"no method of this sweep reads the {field} section "
+                            f"(methods: {', '.join(m for m, _ in methods)})")
         try:
             return with_field(config, key, value)
         except RlbrError as e:
