@@ -95,7 +95,13 @@ def test_a_clearly_better_method_improves_with_probability_one(tmp_path):
     assert agg.to_markdown(result) == agg.to_markdown(agg.aggregate(tables(root), reps=REPS))
 
 
-def test_command_line_aggregate_tables_and_figures(tmp_path, capsys):
+def test_command_line_aggregate_tables_and_figures(tmp_path, capsys, monkeypatch):
+    from rliable import plot_utils
+
+    drawn = {}  # the interval figure's method names: one scored on fewer tasks says so
+    real = plot_utils.plot_interval_estimates
+    monkeypatch.setattr(plot_utils, "plot_interval_estimates",
+                        lambda *a, **k: drawn.update(k) or real(*a, **k))
     root = tmp_path / "cpu-tables"
     for seed in range(2):
         for group, env, bags in (("table-a", "Hopper-v5", "narrow"),
@@ -115,6 +121,7 @@ def test_command_line_aggregate_tables_and_figures(tmp_path, capsys):
     assert {"aggregate-intervals.png", "performance-profiles.png",
             "probability-of-improvement.png"} <= set(figures)
     assert "table-a-curves-Hopper-v5.png" in figures
+    assert set(drawn["algorithms"]) == {"oracle", "rbt", "sac", "sbx SAC (dense) (1 of 2 tasks)"}
     assert main(["report", str(root), "--aggregate", "--reps", str(REPS), "--format", "csv"]) == 0
     per_task, aggregate = capsys.readouterr().out.split("\n\n")
     assert per_task.startswith("env,bags,method,mean")

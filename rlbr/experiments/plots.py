@@ -100,7 +100,7 @@ def learning_curves(table: Table, out_dir: Path, colors: dict[str, str],
                 if curve is None:
                     continue
                 steps, mean, std, n = curve
-                ax.plot(steps, mean, color=colors[column], label=f"{column} ({n} seeds)")
+                ax.plot(steps, mean, color=colors[column], label=f"{column} ({n} seed{'s' if n != 1 else ''})")
                 ax.fill_between(steps, mean - std, mean + std, color=colors[column], alpha=0.2)
             ax.set_title(f"bags: {row[1]}")
             ax.set_xlabel("environment steps")
@@ -219,11 +219,14 @@ def plot_aggregate(agg: Aggregate, out_dir: Path) -> list[Path]:
     cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     colors = {m: cycle[i % len(cycle)] for i, m in enumerate(agg.methods)}
     order = sorted(agg.methods, key=lambda m: agg.interval[m][0, 0])
+    # a method scored on fewer tasks than the others is named so: its interval is not theirs
+    label = {m: m if len(agg.method_tasks[m]) == len(agg.tasks)
+             else f"{m} ({len(agg.method_tasks[m])} of {len(agg.tasks)} tasks)" for m in order}
     fig, axes = plot_utils.plot_interval_estimates(
-        {m: agg.interval[m][0] for m in agg.methods},
-        {m: agg.interval[m][1:] for m in agg.methods}, metric_names=["IQM", "Mean"],
-        algorithms=order, colors=colors, xlabel="normalised score (1 = oracle)",
-        subfigure_width=4.0, row_height=0.45)
+        {label[m]: agg.interval[m][0] for m in agg.methods},
+        {label[m]: agg.interval[m][1:] for m in agg.methods}, metric_names=["IQM", "Mean"],
+        algorithms=[label[m] for m in order], colors={label[m]: colors[m] for m in order},
+        xlabel="normalised score (1 = oracle)", subfigure_width=4.0, row_height=0.45)
     fig.suptitle(f"{len(agg.tasks)} tasks: 95% stratified bootstrap intervals "
                  f"({agg.reps} resamples)", y=1.12)
     paths = [_save_wide(fig, out_dir / "aggregate-intervals.png")]
@@ -233,8 +236,8 @@ def plot_aggregate(agg: Aggregate, out_dir: Path) -> list[Path]:
                                          colors=colors, xlabel=r"normalised score $\tau$",
                                          ylabel=r"fraction of runs with score $> \tau$")
     ax.axvline(1.0, color="0.5", lw=0.8, ls="--")
-    ax.legend([plt.Line2D([0], [0], color=colors[m], lw=2) for m in agg.methods], agg.methods,
-              fontsize="small", loc="upper right")
+    ax.legend([plt.Line2D([0], [0], color=colors[m], lw=2) for m in agg.methods],
+              [label[m] for m in agg.methods], fontsize="small", loc="upper right")
     ax.set_title("Performance profiles (95% bootstrap bands)")
     paths.append(_save(fig, out_dir / "performance-profiles.png"))
 
