@@ -5,6 +5,7 @@ own, the extras for a GPU and for Weights & Biases (offline), and quiet DeepMind
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import re
 import subprocess
@@ -17,33 +18,70 @@ import pytest
 
 from rlbr.buffer import ReplayBuffer
 from rlbr.cli import main
+from rlbr.experiments.sweep.spec import load_sweep
 from rlbr.methods import METHODS, RunFacts
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, scalars
-from test_train import TINY_FLAGS, run_dir, tiny
+from test_train import TINY_FLAGS, _error_line, run_dir, tiny
 
 REPO = Path(__file__).parent.parent
 EXAMPLES = REPO / "examples"
 
 
-def test_an_own_env_and_method_train_through_rlbr_train(tmp_path, monkeypatch, capsys):
-    """From the folder that holds them, as the README says: `--env line_env:Line-v0` and
-    `--method last_half:last-half` import the modules, which register the env and the method."""
+@pytest.fixture
+def from_examples(monkeypatch):
+    """The examples' folder as the current one, as the README says to run them; the modules and
+    the method they register are forgotten afterwards."""
     monkeypatch.chdir(EXAMPLES)
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(EXAMPLES))])
+    yield
+    METHODS.pop("last-half", None)
+    for module in ("line_env", "last_half"):
+        sys.modules.pop(module, None)
+
+
+def test_an_own_env_and_method_train_through_rlbr_train(tmp_path, from_examples, capsys):
+    """From the folder that holds them, as the README says: `--env line_env:Line-v0` and
+    `--method last_half:last-half` import the modules, which register the env and the method;
+    `--method-settings` sets the method's own Settings, which spec.json records."""
     flags = [*TINY_FLAGS, "--out", str(tmp_path), "--env", "line_env:Line-v0", "--bags", "fixed:10",
              "--method", "last_half:last-half", "--steps", "300", "--eval-every", "300"]
-    try:
-        assert main(["train", *flags]) == 0
-    finally:
-        METHODS.pop("last-half", None)
-        for module in ("line_env", "last_half"):
-            sys.modules.pop(module, None)
+    assert main(["train", *flags, "--method-settings", "share=0.25"]) == 0
     out = capsys.readouterr().out
     directory = tmp_path / "line_env_Line-v0" / "fixed_10" / "last_half_last-half" / "seed0"
     assert f"{directory} on device" in out and f"results in {directory}" in out
     rows = read_csv(directory / "eval.csv")
     assert [r["env_step"] for r in rows] == ["300"] and np.isfinite(float(rows[0]["return_mean"]))
+    saved = json.loads((directory / "spec.json").read_text())["config"]
+    assert saved["method_settings"] == ["share=0.25"]
+    assert main(["train", *flags, "--resume", "--method-settings", "share=0.5"]) == 2
+    assert "--method-settings share=0.5 differs from the run's share=0.25" in _error_line(capsys)
+
+
+@pytest.mark.parametrize(("method", "settings", "message"), [
+    ("last_half:last-half", ["share=2"], "--method-settings share=2: share must be in (0, 1]"),
+    ("last_half:last-half", ["shares=0.3"], "unknown field 'shares' of LastHalfSettings"),
+    ("uniform", ["share=0.3"], "method uniform declares no Settings dataclass (it has none)"),
+    ("rbt", ["width=8"], "method rbt declares no Settings dataclass (its settings are --rbt.FIELD)"),
+])
+def test_bad_method_settings_are_one_line_and_leave_nothing_behind(tmp_path, from_examples, capsys,
+                                                                   method, settings, message):
+    flags = [*TINY_FLAGS, "--out", str(tmp_path / "out"), "--method", method]
+    assert main(["train", *flags, "--method-settings", *settings]) == 2
+    assert message in _error_line(capsys)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_sweep_gives_method_settings_to_the_methods_that_declare_them(tmp_path, from_examples,
+                                                                       monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))  # as `rlbr sweep` imports from the current folder
+    spec = tmp_path / "own.yaml"
+    spec.write_text("envs: [Pendulum-v1]\nbags: [fixed:10]\nmethods: [last_half:last-half, uniform]"
+                    "\nseeds: [0]\nsteps: 10000\nvary: {method_settings: [[share=0.25], [share=1]]}\n")
+    runs = load_sweep(spec, tmp_path / "out").runs
+    assert sorted((r.config.method, r.config.method_settings) for r in runs) == [
+        ("last_half:last-half", ("share=0.25",)), ("last_half:last-half", ("share=1",)),
+        ("uniform", ()), ("uniform", ())]
 
 
 def _load_example(name: str):
@@ -55,7 +93,7 @@ def _load_example(name: str):
 
 def test_the_example_method_gives_each_bag_its_reward_on_its_last_half(monkeypatch):
     monkeypatch.setattr("rlbr.methods.METHODS", dict(METHODS))  # registered into a copy
-    LastHalf = _load_example("last_half").LastHalf
+    example = _load_example("last_half")
     buffer = ReplayBuffer(64, 1, 1)
     for t in range(12):
         buffer.add(np.zeros(1), np.zeros(1), np.zeros(1), 1.0, False, False, 0, t)
@@ -63,11 +101,14 @@ def test_the_example_method_gives_each_bag_its_reward_on_its_last_half(monkeypat
     for start, end, reward in bags:
         buffer.add_bag(start, end, reward)
     buffer.mark_settled(12)
-    LastHalf(None, RunFacts(), 1, 1).label(buffer, buffer.bags(), 0, 12)
-    expected = [0, 0, 5 / 3, 5 / 3, 5 / 3, -2, 0, 0, 0, 1, 1, 1]
-    np.testing.assert_allclose(buffer.reward[:12], expected, rtol=1e-6)
-    for start, end, reward in bags:  # every bag's labels sum to its reward
-        assert np.isclose(buffer.reward[start:end + 1].sum(), reward)
+    for share, expected in ((0.5, [0, 0, 5 / 3, 5 / 3, 5 / 3, -2, 0, 0, 0, 1, 1, 1]),
+                            (0.25, [0, 0, 0, 2.5, 2.5, -2, 0, 0, 0, 0, 1.5, 1.5])):
+        buffer.reward[:12] = 0.0
+        method = example.LastHalf(example.LastHalfSettings(share), RunFacts(), 1, 1)
+        method.label(buffer, buffer.bags(), 0, 12)
+        np.testing.assert_allclose(buffer.reward[:12], expected, rtol=1e-6)
+        for start, end, reward in bags:  # every bag's labels sum to its reward
+            assert np.isclose(buffer.reward[start:end + 1].sum(), reward)
 
 
 def test_the_readme_snippet_runs_from_a_folder_of_your_own(tmp_path):

@@ -182,6 +182,17 @@ def test_settings_of_how_a_run_computes_share_a_column(tmp_path):
     assert make_table(gather(root)).columns == ["rbt, RBT lr 0.0003", "rbt, RBT lr 0.001"]
 
 
+def test_a_method_of_your_own_gets_a_column_per_method_settings(tmp_path):
+    root = tmp_path / "runs"
+    sweep_with_variants(root)
+    for seed in range(2):
+        for share in ("0.25", "1"):
+            make_run(root / share, "Pendulum-v1", "traj", "mine:last-half", seed, 1.0,
+                     method_settings=[f"share={share}"])
+    assert make_table(gather(root)).columns == ["mine:last-half, settings share=0.25",
+                                                "mine:last-half, settings share=1"]
+
+
 def test_runs_linked_in_from_elsewhere_are_gathered_once(tmp_path):
     """Runs kept in two places, linked into one tree; a link back up the tree is no cycle."""
     for seed in range(2):

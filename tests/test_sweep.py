@@ -168,6 +168,8 @@ BASE = "envs: [Pendulum-v1]\nbags: [traj]\nmethods: [uniform]\nseeds: [0]\nsteps
     (BASE + "overrides:\n  rbt.layers: 4\n", "7: overrides.rbt.layers",
      "no method of this sweep reads the rbt section (methods: uniform)"),
     (BASE + "vary:\n  hc.reg_coef: [1, 5]\n", "7: vary.hc.reg_coef", "reads the hc section"),
+    (BASE + "overrides: {method_settings: [share=0.3]}\n", "6: overrides.method_settings",
+     "no method of this sweep reads --method-settings (methods: uniform)"),
     (BASE + "slurm:\n  partitionn: gpu\n", "7: slurm.partitionn", "unknown field"),
     (BASE + "envs: [Pendulum-v1\n", "7: ", "not valid YAML"),
 ])

@@ -197,6 +197,8 @@ def _value_words(value: str) -> str:
 
 def setting_words(key: str, value: str | None) -> str:
     """A differing setting as a reader says it: "50k steps", "RBT lr 0.001", "SAC gamma 0.9"."""
+    if key == "method_settings" and value is not None:  # ["share=0.25"]: "settings share=0.25"
+        return f"settings {' '.join(json.loads(value)) or 'none'}"
     value = "unset" if value is None else _value_words(value)
     if key in WORDS:
         return WORDS[key].format(value)

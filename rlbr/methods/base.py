@@ -70,12 +70,15 @@ class RunningRange:
 
 class Method:
     """A reward-redistribution method, built as `cls(settings, run, obs_dim, act_dim)`:
-    `settings` is its own config section (the TrainConfig field named `section`; None for
-    methods without one) and `run` the RunFacts it reads."""
+    `settings` is its own config section (the TrainConfig field named `section`), else its
+    `Settings` as --method-settings sets them, else None; `run` is the RunFacts it reads."""
 
     name: ClassVar[str]
     section: ClassVar[str | None] = None
     """The TrainConfig field that holds this method's settings (e.g. "rbt"), or None."""
+    Settings: ClassVar[type | None] = None
+    """For a method of your own, which has no TrainConfig field: the (frozen) dataclass of its
+    settings, built from its defaults and `rlbr train --method-settings FIELD=VALUE ...`."""
     metric_names: ClassVar[tuple[str, ...]] = sac.METRIC_NAMES
     """Columns of train.csv: the agent's metrics, then the reward model's."""
     random_warmup: ClassVar[bool] = True

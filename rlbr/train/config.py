@@ -40,6 +40,9 @@ class TrainConfig:
     method: str = "uniform"
     """oracle, sac, uniform, ircr, rrd, rrd-unbiased, diaster, lrr, rbt, rbt-nobidir, rbt-nostate,
     rbt-none, hc, rnd, shaping, lirpg, or MODULE:NAME for a method that MODULE registers."""
+    method_settings: tuple[str, ...] = ()
+    """FIELD=VALUE settings of a method of your own that declares a `Settings` dataclass
+    (Method.Settings), read as YAML; rlbr's methods take theirs as --SECTION.FIELD."""
     reward_norm: typing.Literal["none", "bag-rate"] = "none"
     """none, or bag-rate: SAC sees each per-step label r as (r - m) / (M - m), with m and M the
     running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
@@ -210,12 +213,40 @@ def with_assignment(obj, item: str):
 
 METHOD_SECTIONS = ("rrd", "diaster", "lrr", "rbt", "hc", "rnd", "shaping", "lirpg")
 """The TrainConfig fields that hold one method's settings each (Method.section)."""
+OWN_SETTINGS = "method_settings"
+"""The TrainConfig field of the settings of a method of your own (Method.Settings)."""
+
+
+def registered(method: str) -> type[Method] | None:
+    """The class of a --method value that is registered already (MODULE:NAME by its NAME)."""
+    return METHODS.get(method.rpartition(":")[2])
 
 
 def uses_section(method: str, section: str) -> bool:
-    """Whether a method reads a nested config section: `sac`, and its own (`rbt` for rbt-none).
-    A method not registered (yet) reads only `sac`."""
-    return section == "sac" or (method in METHODS and METHODS[method].section == section)
+    """Whether a method reads a nested config section (`sac`, and its own: `rbt` for rbt-none)
+    or, for OWN_SETTINGS, --method-settings. A method not registered (yet) reads only `sac`."""
+    cls = registered(method)
+    if section == OWN_SETTINGS:
+        return cls is not None and cls.Settings is not None
+    return section == "sac" or (cls is not None and cls.section == section)
+
+
+def own_settings(cls: type[Method], items: tuple[str, ...]):
+    """The settings a method of your own is built with: its `Settings` dataclass with each
+    FIELD=VALUE of --method-settings applied (None for a method without one, which takes none)."""
+    if cls.Settings is None:
+        if items:
+            takes = f"its settings are --{cls.section}.FIELD" if cls.section else "it has none"
+            raise RlbrError(f"--method-settings {' '.join(items)}: method {cls.name} declares no "
+                            f"Settings dataclass ({takes})")
+        return None
+    settings = cls.Settings()
+    for item in items:
+        try:
+            settings = with_assignment(settings, item)
+        except RlbrError as e:
+            raise RlbrError(f"--method-settings {item}: {e}") from None
+    return settings
 
 
 def refuse_unread_section(method: str, section: str, given: str) -> None:
@@ -223,7 +254,7 @@ def refuse_unread_section(method: str, section: str, given: str) -> None:
     ignored without a word, and the run taken for one of that method: refuse it, naming the
     setting as the user gave it (`given`). A method not registered yet (MODULE:NAME before its
     import) is not checked."""
-    if method in METHODS and section in METHOD_SECTIONS and not uses_section(method, section):
+    if registered(method) and section in METHOD_SECTIONS and not uses_section(method, section):
         readers = [name for name, cls in METHODS.items() if cls.section == section]
         raise RlbrError(f"{given} is a setting of {', '.join(readers)}, and --method {method} "
                         f"does not read it: give --method {readers[0]} or drop it")
@@ -234,7 +265,7 @@ def recorded(config: TrainConfig) -> dict:
     own section (the other methods' sections take no part in the run)."""
     data = dataclasses.asdict(config)
     return {k: v for k, v in data.items()
-            if k not in METHOD_SECTIONS or uses_section(config.method, k)}
+            if k not in (*METHOD_SECTIONS, OWN_SETTINGS) or uses_section(config.method, k)}
 
 
 def run_facts(config: TrainConfig, spec: BagSpec | None = None) -> RunFacts:
@@ -250,7 +281,10 @@ def build_method(config: TrainConfig, obs_dim: int, act_dim: int,
                  spec: BagSpec | None = None) -> Method:
     """The run's method, built from its own config section and the run facts it reads."""
     cls = get_method(config.method)
-    settings = getattr(config, cls.section) if cls.section else None
+    if cls.section:
+        settings = getattr(config, cls.section)
+    else:
+        settings = own_settings(cls, config.method_settings)
     return cls(settings, run_facts(config, spec), obs_dim, act_dim)
 
 

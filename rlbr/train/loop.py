@@ -31,7 +31,8 @@ from rlbr.pytrees import restore_pytree
 from rlbr.methods import get_method
 from rlbr.methods.diagnostics import episode_redistribution
 from rlbr.train import checkpoint
-from rlbr.train.config import TrainConfig, build_method, check_values, resumed_config
+from rlbr.train.config import (TrainConfig, build_method, check_values, own_settings,
+                               resumed_config)
 from rlbr.train.rundir import (RESTARTED, CsvLog, ScalarLog, device, git_sha, run_path,
                                spec_record, start_over, write_json)
 
@@ -75,7 +76,7 @@ def check_bag_reward(bag_reward: str, method: str) -> None:
 
 def validate(config: TrainConfig) -> BagSpec:
     """Refuse bad input before anything is created on disk; returns the parsed bag spec."""
-    get_method(config.method)
+    own_settings(get_method(config.method), config.method_settings)
     check_values(config)
     check_reward_norm(config.reward_norm, config.method)
     check_bag_reward(config.bag_reward, config.method)

@@ -16,7 +16,8 @@ The spec (design.md, "Sweep spec"):
     slurm: {time: 240, cpus: 4, gpus: 1, runs_per_job: 4}       # optional, see SlurmOptions
 
 A method section set under `overrides` or `vary` must be read by one of the spec's methods (a
-setting no run would read is a mistake, not a no-op).
+setting no run would read is a mistake, not a no-op); so must `method_settings` (the FIELD=VALUE
+list of --method-settings), which goes to the runs of the methods that declare Settings only.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ import yaml
 
 from rlbr.errors import RlbrError
 from rlbr.experiments.sweep.grid import Run, SlurmOptions, Sweep, scaled
-from rlbr.train.config import (METHOD_SECTIONS, PROFILES, TrainConfig, apply_profile, coerce,
-                               with_field)
+from rlbr.train.config import (METHOD_SECTIONS, OWN_SETTINGS, PROFILES, TrainConfig, apply_profile,
+                               coerce, own_settings, with_field)
 
 REQUIRED = ("envs", "bags", "methods", "seeds", "steps")
 OPTIONAL = ("name", "profile", "overrides", "vary", "slurm")
@@ -149,6 +150,8 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
     bags = checked("bags", parse_bags)
     methods = checked("methods", get_method)
     read_sections = {get_method(m).section for m, _ in methods}
+    if any(get_method(m).Settings is not None for m, _ in methods):
+        read_sections.add(OWN_SETTINGS)
     seeds = doc.items(top["seeds"][1], "seeds", int)
     for seed, node in seeds:
         if seed < 0:
@@ -180,8 +183,9 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
             raise doc.error(node, where, f"set by the grid: use the spec's key {GRID_FIELDS[field]!r}")
         if field in OWN_FIELDS:
             raise doc.error(node, where, "set by rlbr sweep itself")
-        if field in METHOD_SECTIONS and field not in read_sections:
-            raise doc.error(node, where, f"no method of this sweep reads the {field} section "
+        if field in (*METHOD_SECTIONS, OWN_SETTINGS) and field not in read_sections:
+            what = "--method-settings" if field == OWN_SETTINGS else f"the {field} section"
+            raise doc.error(node, where, f"no method of this sweep reads {what} "
                             f"(methods: {', '.join(m for m, _ in methods)})")
         try:
             return with_field(config, key, value)
@@ -220,7 +224,8 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         if scale is not None:
             config = scaled(config, scale)
         try:  # cadences and budget; env, bags and methods were checked above, with their lines
-            validate(dataclasses.replace(config, env=envs[0][0], bags=bags[0][0], method="sac"))
+            validate(dataclasses.replace(config, env=envs[0][0], bags=bags[0][0], method="sac",
+                                         method_settings=()))
         except RlbrError as e:
             raise RlbrError(f"{doc.path}:{settings_line.start_mark.line + 1}: "
                             f"{settings_line.value}: {e}") from None
@@ -228,11 +233,14 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
             try:
                 check_reward_norm(config.reward_norm, method)
                 check_bag_reward(config.bag_reward, method)
+                own_settings(get_method(method), config.method_settings
+                             if get_method(method).Settings else ())
             except RlbrError as e:
                 raise doc.error(node, "methods", str(e)) from None
         for (env, _), (bag, _), (method, _), (seed, _) in itertools.product(envs, bags, methods, seeds):
+            own = config.method_settings if get_method(method).Settings else ()  # others: none
             runs.append(Run(dataclasses.replace(
-                config, env=env, bags=bag, method=method, seed=seed,
+                config, env=env, bags=bag, method=method, seed=seed, method_settings=own,
                 out=str(root / label if label else root), resume=True, no_progress=True), label))
 
     slurm = SlurmOptions()
