@@ -57,11 +57,12 @@ def logs(directory: Path) -> dict:
             "tb": tensorboard_scalars(directory)}
 
 
-def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path):
+def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path, capsys):
     """SIGKILL before the first checkpoint (the resumed run says it starts over and starts its
     logs afresh), SIGKILL with the default cadence (a checkpoint every tenth of the budget) after
     its first checkpoint, and SIGTERM mid-episode (it writes its own checkpoint): each resumed run
-    logs exactly what the run that was never interrupted logs, each row once."""
+    logs exactly what the run that was never interrupted logs, each row once. While a run trains,
+    a second process on its directory is refused and changes nothing; its lock dies with it."""
     flags = _flags(Path("."), **{"--steps": "1200"})[2:]
     at = flags.index("--checkpoint-every")
     default_cadence = flags[:at] + flags[at + 2:]
@@ -87,6 +88,14 @@ def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path):
         for name in sorted(pending):
             assert procs[name].poll() is None, (name, procs[name].communicate())
             if ready(name):
+                if name == "killed":
+                    before = {p.name: p.read_bytes() for p in dirs[name].iterdir() if p.is_file()}
+                    again = ["train", "--out", str(tmp_path / name), "--resume", *cuts[name][1]]
+                    assert main(again) == 2
+                    assert "is in use by another process" in _error_line(capsys)
+                    after = {p.name: p.read_bytes() for p in dirs[name].iterdir() if p.is_file()}
+                    assert set(before) <= set(after)  # nothing removed, the spec untouched
+                    assert after["spec.json"] == before["spec.json"]
                 procs[name].send_signal(cuts[name][0])
                 pending.discard(name)
         assert time.time() < deadline, f"never ready: {sorted(pending)}"

@@ -4,6 +4,7 @@ cluster (tests/slurm/setup.sh)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -18,8 +19,10 @@ from test_train import _wait_for
 
 from rlbr.cli import main
 from rlbr.experiments.sweep import load_sweep, run_status
+from rlbr.experiments.sweep.__main__ import main as sweep_child
 from rlbr.methods import METHODS
 from rlbr.train.config import TrainConfig
+from rlbr.train.rundir import IN_USE_EXIT, hold
 
 TESTS = Path(__file__).parent
 REPO = TESTS.parent
@@ -216,6 +219,29 @@ def test_interrupted_sweep_reruns_only_what_is_missing(tmp_path):
     assert (attempts(first), attempts(second)) == (2, 1)
     manifest = json.loads((out / "resume.sweep.json").read_text())
     assert [r["id"] for r in manifest["runs"]] == [r.id for r in sweep.runs]
+
+
+def test_a_run_that_another_process_trains_is_left_to_it(tmp_path, capsys):
+    """A run directory whose lock another process holds (its `rlbr train`, or another sweep's
+    child) is reported as running and neither started over nor started; the rest of the sweep
+    runs. A child that finds its run taken exits 75, not as a failure of the run."""
+    spec = write(tmp_path, "name: busy\nenvs: [Pendulum-v1]\nbags: [fixed:20]\n"
+                 "methods: [uniform, sac]\nseeds: [0]\nsteps: 300\n" + TINY)
+    out = tmp_path / "out"
+    busy = run_dir(out, "Pendulum-v1", "fixed:20", "sac")
+    lock = hold(busy)  # as the training process holds it; its logs so far, no checkpoint yet
+    (busy / "train.csv").write_text("env_step\n100\n")
+    try:
+        assert main(["sweep", str(spec), "--out", str(out), "--max-parallel", "1"]) == 1
+        child = sweep_child([json.dumps(dataclasses.asdict(load_sweep(spec, out).runs[1].config))])
+        assert child == IN_USE_EXIT
+    finally:
+        lock.close()
+    err = capsys.readouterr().err
+    assert "1 running, 1 new; running 1" in err and "sweep busy: 1 done, 1 running" in err
+    assert (busy / "train.csv").read_text() == "env_step\n100\n"
+    assert not (busy / "summary.json").exists() and not (busy / "stdout.log").exists()
+    assert [run_status(r) for r in load_sweep(spec, out).runs] == ["done", "new"]
 
 
 def test_failing_runs_do_not_stop_the_sweep(tmp_path, capsys, test_envs_importable):

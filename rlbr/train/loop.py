@@ -33,8 +33,8 @@ from rlbr.methods.diagnostics import episode_redistribution
 from rlbr.train import checkpoint
 from rlbr.train.config import (TrainConfig, build_method, check_values, own_settings,
                                resumed_config)
-from rlbr.train.rundir import (RESTARTED, CsvLog, ScalarLog, device, git_sha, run_path,
-                               spec_record, start_over, write_json)
+from rlbr.train.rundir import (LOCK, RESTARTED, CsvLog, ScalarLog, device, git_sha, hold,
+                               run_path, spec_record, start_over, write_json)
 
 EVAL_COLUMNS = ["env_step", "return_mean", "return_std", "returns"]
 LOOP_COUNTERS = ("step", "episode", "episode_start", "label_cursor", "bag_cursor", "last_eval")
@@ -367,9 +367,18 @@ def train(config: TrainConfig) -> dict:
     starts over: its logs are cleared, and it says so."""
     spec = validate(config)
     directory = run_path(config.out, config.env, config.bags, config.method, config.seed)
+    lock = hold(directory)  # RunInUse while another process trains this run
+    try:
+        return _train(config, spec, directory)
+    finally:
+        lock.close()
+
+
+def _train(config: TrainConfig, spec: BagSpec, directory: Path) -> dict:
+    """train() with the run directory's lock held."""
     spec_file, summary_file = directory / "spec.json", directory / "summary.json"
     extend = False
-    if directory.exists() and any(directory.iterdir()):
+    if any(p.name != LOCK for p in directory.iterdir()):
         if not config.resume:
             raise RlbrError(f"run directory {directory} exists; pass --resume to continue it "
                             "or choose another --out")

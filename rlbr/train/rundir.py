@@ -10,6 +10,7 @@ files back to the checkpoint it restores, so every log holds each row once.
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
 import os
@@ -17,9 +18,11 @@ import platform
 import shutil
 import subprocess
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 
+from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
 from rlbr.train.config import recorded
 
@@ -40,6 +43,48 @@ def path_name(name: str) -> str:
 RESTARTED = ("eval.csv", "train.csv", "tb", "checkpoint", "summary.json", "redistribution.npz",
              "wandb")
 """What a run that starts over loses: everything but its spec.json and stdout.log."""
+
+LOCK = ".lock"
+"""The file whose lock a process holds while it trains the run (rlbr train, a sweep's child)."""
+IN_USE_EXIT = 75
+"""The exit code of a sweep's child that found its run directory in use (EX_TEMPFAIL)."""
+
+
+class RunInUse(RlbrError):
+    """Another process holds the run directory's lock."""
+
+
+def hold(directory: Path, wait_s: float = 1.0):
+    """Take the run directory's lock (created with the directory if need be) for as long as the
+    returned file stays open: a second process that trains the same run, whose logs and
+    checkpoint would interleave with this one's, is refused. The lock is the kernel's (flock),
+    so it ends with the process, even one killed with -9; over NFS Linux maps it to a POSIX lock.
+    It is retried for `wait_s`, past any in_use probe (which holds it for a moment only)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    handle = open(directory / LOCK, "a")  # noqa: SIM115 (open while the run trains)
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return handle
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                handle.close()
+                raise RunInUse(f"run directory {directory} is in use by another process (an "
+                               "rlbr train or sweep of the same run); let it end, or stop it "
+                               "first") from None
+            time.sleep(0.05)
+
+
+def in_use(directory: Path) -> bool:
+    """Whether another process holds the run directory's lock (tried once and let go at once)."""
+    if not (directory / LOCK).exists():
+        return False
+    try:
+        hold(directory, wait_s=0.0).close()
+    except RunInUse:
+        return True
+    return False
 
 
 def start_over(directory: Path, names=RESTARTED) -> None:

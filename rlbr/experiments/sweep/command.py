@@ -114,7 +114,7 @@ def _counts(statuses) -> str:
     counts: dict[str, int] = {}
     for status in statuses:
         counts[status] = counts.get(status, 0) + 1
-    order = ("done", "partial", "failed", "new", "conflict")
+    order = ("done", "running", "partial", "failed", "new", "conflict")
     return ", ".join(f"{counts[s]} {s}" for s in order if s in counts)
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from rlbr.errors import RlbrError
 from rlbr.experiments.sweep.grid import Run
 from rlbr.experiments.sweep.state import last_step, prepare, read_json, run_status, tail
-from rlbr.train.rundir import write_json
+from rlbr.train.rundir import IN_USE_EXIT, write_json
 
 INTERRUPTED = {128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM}
 """Exit codes of a run that stopped on a signal after writing its checkpoint."""
@@ -30,7 +30,7 @@ CACHE = ".jax-cache"
 class Outcome:
     run: Run
     status: str
-    """done, failed or partial."""
+    """done, failed, partial, or running (left to another process that trains it)."""
     exit_code: int
     process_s: float
     """Wall time of the run's process, start-up included."""
@@ -135,7 +135,12 @@ class LocalPool:
 
     # --- children ---------------------------------------------------------------------------
     def _start(self, run: Run, slot: int) -> None:
-        fresh = run_status(run) == "new"
+        status = run_status(run)
+        if status == "running":  # taken since the sweep began: left to the process that has it
+            self.outcomes.append(Outcome(run, "running", IN_USE_EXIT, 0.0, False))
+            self._event(self.outcomes[-1])
+            return
+        fresh = status == "new"
         prepare(run)
         run.dir.mkdir(parents=True, exist_ok=True)
         cpus = self.slots[slot]
@@ -169,6 +174,8 @@ class LocalPool:
             status = "done"
         elif code in INTERRUPTED:
             status = "partial"
+        elif code == IN_USE_EXIT:  # another process took the run as this one started
+            status = "running"
         else:
             status = "failed"
             if summary.get("status") != "failed":  # a crash, not an error the loop reported
@@ -183,6 +190,8 @@ class LocalPool:
     def _event(self, outcome: Outcome) -> None:
         if outcome.status == "failed":
             text = f"failed  {outcome.run.name} (exit {outcome.exit_code}); log {outcome.run.dir}/stdout.log"
+        elif outcome.status == "running":
+            text = f"skipped {outcome.run.name}: another process trains it"
         elif outcome.status == "partial":
             text = f"stopped {outcome.run.name} at step {last_step(outcome.run)} (checkpointed)"
         else:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from rlbr.experiments.sweep.grid import Run, Sweep, identity
 from rlbr.train.config import NOT_RESULTS, flat, saved_fields
-from rlbr.train.rundir import RESTARTED, start_over, write_json
+from rlbr.train.rundir import RESTARTED, in_use, start_over, write_json
 
 
 def read_json(path: Path) -> dict | None:
@@ -23,11 +23,13 @@ def read_json(path: Path) -> dict | None:
 
 
 def run_status(run: Run) -> str:
-    """done, failed, partial (started: it resumes or restarts), new, or conflict (the directory
-    holds a run with another config)."""
+    """done, failed, partial (started: it resumes or restarts), new, conflict (the directory
+    holds a run with another config), or running (another process trains it now)."""
     spec = read_json(run.dir / "spec.json")
     if spec is not None and differences(run, spec.get("config", {})):
         return "conflict"
+    if in_use(run.dir):
+        return "running"
     summary = read_json(run.dir / "summary.json") or {}
     if summary.get("status") == "finished":
         return "done"
