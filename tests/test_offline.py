@@ -277,6 +277,10 @@ def test_refused_methods_and_outputs(tmp_path, capsys, minari_log):
              "--set rbt.lr=1e-3 is a setting of rbt, rbt-nobidir")):
         rc, _, err = redistribute([*log, *args], capsys)
         assert rc == 2 and words in err and err.count("\n") == 1, err
+    rc, _, err = redistribute(["minari:rlbr-test/absent-v0", "--bags", "fixed:10", "--method",
+                               "uniform", "--out", str(tmp_path / "o.npz")], capsys)
+    assert rc == 2 and "no local Minari dataset 'rlbr-test/absent-v0'" in err, err
+    assert "download=True" not in err and "rlbr reads local datasets only" in err
     assert not (tmp_path / "o.npz").exists()
     with pytest.raises(RlbrError, match="leave out --bags"):
         offline.logged_data(**with_explicit_bags(arrays()), bags="fixed:10")

@@ -242,7 +242,9 @@ def minari_dataset(name: str):
     try:
         return minari.load_dataset(name, download=False)
     except (FileNotFoundError, ValueError) as e:
-        raise RlbrError(f"data: no local Minari dataset {name!r} ({e})") from None
+        reason = str(e).split(" Use download=True")[0]  # rlbr never downloads: no such advice
+        raise RlbrError(f"data: no local Minari dataset {name!r} ({reason}); rlbr reads local "
+                        f"datasets only: `minari download {name}` fetches a remote one") from None
 
 
 def load_minari(name: str, bags: str | None, seed: int = 0) -> LoggedData:
