@@ -1,4 +1,4 @@
-"""Block attention (rlbr.methods.block_attention): the tiles it lists are exactly those that a
+"""Block attention (rlbr.methods.rbt.block_attention): the tiles it lists are exactly those that a
 packed row's causal, per-window mask leaves open; attention on them is dense masked attention,
 values and gradients; and RBT's gradient step uses it only where it applies and pays, with the
 dense step's loss and gradient."""
@@ -16,8 +16,8 @@ from test_rbt import ACT, OBS, TINY, fill, make
 
 from rlbr.buffer import ReplayBuffer
 from rlbr.methods import rbt
-from rlbr.methods.block_attention import balance_rows, block_attention, bucket, tile_pairs
-from rlbr.methods.transformer import RewardBagTransformer
+from rlbr.methods.rbt.block_attention import balance_rows, block_attention, bucket, tile_pairs
+from rlbr.methods.rbt.transformer import RewardBagTransformer
 
 
 def packed_rows(rows: int, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Chunked causal attention (rlbr.methods.causal_attention) is dense masked attention, in value
+"""Chunked causal attention (rlbr.methods.rbt.causal_attention) is dense masked attention, in value
 and gradient, on windows alone and on packed rows; RBT's model uses it on rows longer than one
 tile, with the dense model's outputs."""
 
@@ -13,9 +13,9 @@ import pytest
 from test_block_attention import assert_dense_masked_attention, packed_rows
 from test_rbt import ACT, OBS, TINY
 
-from rlbr.methods.causal_attention import causal_attention
+from rlbr.methods.rbt.causal_attention import causal_attention
 from rlbr.methods.rbt import RBTLearner
-from rlbr.methods.transformer import RewardBagTransformer
+from rlbr.methods.rbt.transformer import RewardBagTransformer
 
 
 @pytest.mark.parametrize("layout", ["alone", "packed"])
@@ -32,7 +32,7 @@ def test_the_model_on_long_windows_gives_the_dense_outputs(monkeypatch):
     """Windows of 40 steps (80 tokens) with chunks of 16 take the chunked path (and the
     bidirectional layer row by row); chunk 0 is dense. Outputs and the gradient of a loss on
     the real steps."""
-    from rlbr.methods import transformer
+    from rlbr.methods.rbt import transformer
 
     calls = []
     monkeypatch.setattr(transformer, "causal_attention",

@@ -9,21 +9,21 @@ next-state loss), and SAC trains on r̂. Departures from the authors' code, all 
 - the same windows (bag-aligned, within one episode, episode timesteps, padded and masked) serve
   training and relabelling, and relabelling uses every output of one forward pass per window;
 - tokens are s_t then a_t, and both heads read the two outputs of step t, which have seen
-  s_0..s_t and a_0..a_t (see rlbr.methods.transformer);
+  s_0..s_t and a_0..a_t (see rlbr.methods.rbt.transformer);
 - the bidirectional layer scales q·k by 1/sqrt(d), as the paper writes;
 - weight decay skips biases and LayerNorm scales;
 - ours, not in §6: no timestep embedding by default (`time_embedding`; the paper profile has
   it), as with fixed bags the timestep tells a step's place in its bag;
 - ours, speed only: short windows may be packed several to a row (`pack`), and a gradient step
   on such rows computes attention on the open tiles of the mask only (`attention_tile`,
-  rlbr.methods.block_attention); both leave every window's outputs as they are alone. Long
+  rlbr.methods.rbt.block_attention); both leave every window's outputs as they are alone. Long
   rows otherwise take chunked causal attention (`attention_chunk`,
-  rlbr.methods.causal_attention), the dense outputs up to rounding.
+  rlbr.methods.rbt.causal_attention), the dense outputs up to rounding.
 
 Modules, one job each: config.py (RBTConfig, PAPER), learner.py (the pure-JAX learner: state,
 losses, update, forward pass), readout.py (the least-squares readout solve), windows.py
 (windows in, r̂ out: tiling, chunked prediction, relabelling) and method.py (the Method classes,
-with the window length and the training schedule). The network is rlbr.methods.transformer.
+with the window length and the training schedule). The network is rlbr.methods.rbt.transformer.
 This package re-exports the names other code uses.
 """
 

@@ -138,7 +138,7 @@ class RBTConfig:
     run faster per window (benchmarks/results/speed/); the paper profile, meant for a GPU, keeps
     64."""
     attention_tile: int = 128
-    """Block attention in gradient steps (ours; rlbr.methods.block_attention): the GPT blocks
+    """Block attention in gradient steps (ours; rlbr.methods.rbt.block_attention): the GPT blocks
     compute attention on tiles of this many tokens, only those the causal, per-window mask
     leaves open, when that is under `BLOCK_BELOW` of the dense cost; the loss and its gradient
     are the dense ones up to rounding. It pays on long rows of packed short windows (logged data
@@ -148,7 +148,7 @@ class RBTConfig:
     attention dropout; the paper profile) or micro-batches; 0: never."""
     attention_chunk: int = 512
     """Chunked causal attention on rows longer than this many tokens (two a step) that block
-    attention does not take (ours; rlbr.methods.causal_attention): each chunk of this many
+    attention does not take (ours; rlbr.methods.rbt.causal_attention): each chunk of this many
     queries is scored only against the keys at or before it, one row at a time, so the scores
     stay small enough for the cache and half of a long row's are never computed; the outputs are
     the dense ones up to rounding. On windows of whole 1000-step episodes (`traj` bags on

@@ -17,9 +17,9 @@ import optax
 from flax import struct
 
 from rlbr.buffer import Windows
-from rlbr.methods.block_attention import balance_rows, bucket, open_tiles, padded
+from rlbr.methods.rbt.block_attention import balance_rows, bucket, open_tiles, padded
 from rlbr.methods.rbt.config import BLOCK_BELOW, RBTConfig
-from rlbr.methods.transformer import RewardBagTransformer, with_readout
+from rlbr.methods.rbt.transformer import RewardBagTransformer, with_readout
 
 BATCH_FIELDS = ("obs", "action", "next_obs", "terminated", "timestep", "mask", "segment",
                 "bag_lo", "bag_hi", "bag_reward", "bag_mask")

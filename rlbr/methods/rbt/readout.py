@@ -15,7 +15,7 @@ from rlbr.buffer import Windows
 from rlbr.methods.rbt.config import RBTConfig
 from rlbr.methods.rbt.learner import RBTLearner, forward, learner_bag_sums
 from rlbr.methods.rbt.windows import window_chunks
-from rlbr.methods.transformer import with_readout
+from rlbr.methods.rbt.transformer import with_readout
 
 
 @jax.jit

@@ -21,7 +21,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rlbr.methods.block_attention import BIG_NEG
+from rlbr.methods.rbt.block_attention import BIG_NEG
 
 
 def _rows(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:

@@ -20,10 +20,10 @@ away from real positions; the key mask makes that hold for any mask, and the bid
 needs it anyway. Real outputs therefore never depend on what the padded positions hold. The
 segment mask does the same between windows packed into one row: the model has no positional
 input but the timestep, so a window's outputs are the same packed or alone. Given the list of
-open tiles (`pairs`), the GPT blocks compute only those (rlbr.methods.block_attention): a row
+open tiles (`pairs`), the GPT blocks compute only those (rlbr.methods.rbt.block_attention): a row
 of many short windows then costs about what its windows cost alone, not its full length squared.
 Without it, long rows (whole 1000-step episodes) take chunked causal attention
-(rlbr.methods.causal_attention), which skips the keys after each chunk of queries and keeps each
+(rlbr.methods.rbt.causal_attention), which skips the keys after each chunk of queries and keeps each
 chunk's scores small enough for the cache.
 """
 
@@ -36,8 +36,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from rlbr.methods.block_attention import BIG_NEG, block_attention
-from rlbr.methods.causal_attention import causal_attention
+from rlbr.methods.rbt.block_attention import BIG_NEG, block_attention
+from rlbr.methods.rbt.causal_attention import causal_attention
 
 
 class Block(nn.Module):
@@ -95,11 +95,11 @@ class RewardBagTransformer(nn.Module):
     and the ablation's MLP would bend (Hopper's reward is linear in them)."""
 
     attention_tile: int = 128
-    """Tokens per tile of block attention (rlbr.methods.block_attention), used when a call
+    """Tokens per tile of block attention (rlbr.methods.rbt.block_attention), used when a call
     passes `pairs` built for this tile."""
     attention_chunk: int = 512
     """Without `pairs`, rows longer than this many tokens take chunked causal attention
-    (rlbr.methods.causal_attention), queries in chunks of this size, except while dropout
+    (rlbr.methods.rbt.causal_attention), queries in chunks of this size, except while dropout
     trains (it has no attention dropout); their bidirectional layer runs one row at a time, so
     that its scores stay in the cache too. 0: always dense."""
 
