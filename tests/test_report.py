@@ -182,6 +182,22 @@ def test_settings_of_how_a_run_computes_share_a_column(tmp_path):
     assert make_table(gather(root)).columns == ["rbt, RBT lr 0.0003", "rbt, RBT lr 0.001"]
 
 
+def test_a_bag_reward_other_than_the_sum_makes_a_row_of_its_own(tmp_path):
+    """What a bag reports is part of the task, as its bags are: runs under --bag-reward mean (a
+    sweep's `vary`) are a row beside the sums', under the same method columns."""
+    root = tmp_path / "runs"
+    sweep_with_variants(root)
+    for seed in range(2):
+        for variant, bag_reward, final in (("a", "sum", 3.0), ("b", "mean", 1.0)):
+            for method in ("uniform", "rrd"):
+                make_run(root / variant, "Hopper-v5", "fixed:100", method, seed, final + seed,
+                         bag_reward=bag_reward)
+    table = make_table(gather(root))
+    assert sorted(table.columns) == ["rrd", "uniform"]
+    assert sorted(table.rows) == [("Hopper-v5", "fixed:100"), ("Hopper-v5", "fixed:100, mean")]
+    assert table.cells[("Hopper-v5", "fixed:100, mean"), "rrd"].mean == 1.5
+
+
 def test_a_method_of_your_own_gets_a_column_per_method_settings(tmp_path):
     root = tmp_path / "runs"
     sweep_with_variants(root)

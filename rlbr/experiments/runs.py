@@ -31,7 +31,9 @@ PEER = "sbx-sac"
 PEER_LABEL = "sbx SAC (dense)"
 LAYOUT = "<dir>/[<sweep out>/]<env>/<bags>/<method>/seed<k>/ with spec.json and eval.csv"
 GRID = ("env", "bags", "method", "seed")
-NOT_SETTINGS = (*GRID, "out", "resume", "no_progress")
+NOT_SETTINGS = (*GRID, "bag_reward", "out", "resume", "no_progress")
+"""Fields that never split a column: the grid's, the bag reward (its row says it), and how a run is
+shown."""
 HOW_NOT_WHAT = ("checkpoint_every", "rbt.relabel_batch", "rbt.micro_batches")
 """Settings that change how a run computes, not what it computes (resume equals an uninterrupted
 run; windows per forward pass; gradient slices that add up to the whole batch's): runs that differ
@@ -63,7 +65,11 @@ class RunRecord:
 
     @property
     def row(self) -> tuple[str, str]:
-        return self.config["env"], self.config["bags"]
+        """(env, bag setting): the bag protocol, and the bag reward where it is not the sum (what
+        a bag reports is part of the task, as its bags are)."""
+        bag_reward = self.config.get("bag_reward", "sum")
+        bags = self.config["bags"] if bag_reward == "sum" else f"{self.config['bags']}, {bag_reward}"
+        return self.config["env"], bags
 
     @property
     def peer(self) -> bool:
