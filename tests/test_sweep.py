@@ -5,6 +5,7 @@ cluster (tests/slurm/setup.sh)."""
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import shutil
@@ -22,6 +23,7 @@ from rlbr.experiments.sweep import load_sweep, run_status
 from rlbr.experiments.sweep.__main__ import main as sweep_child
 from rlbr.methods import METHODS
 from rlbr.train.config import TrainConfig
+from rlbr.train import rundir
 from rlbr.train.rundir import IN_USE_EXIT, hold
 
 TESTS = Path(__file__).parent
@@ -242,6 +244,16 @@ def test_a_run_that_another_process_trains_is_left_to_it(tmp_path, capsys):
     assert (busy / "train.csv").read_text() == "env_step\n100\n"
     assert not (busy / "summary.json").exists() and not (busy / "stdout.log").exists()
     assert [run_status(r) for r in load_sweep(spec, out).runs] == ["done", "new"]
+
+
+def test_a_file_system_without_locks_runs_unlocked_with_a_warning(tmp_path, monkeypatch, capsys):
+    def no_locks(*_):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(rundir.fcntl, "flock", no_locks)
+    hold(tmp_path / "run").close()
+    assert "cannot be locked (No locks available)" in capsys.readouterr().err
+    assert not rundir.in_use(tmp_path / "run")
 
 
 def test_failing_runs_do_not_stop_the_sweep(tmp_path, capsys, test_envs_importable):

@@ -67,7 +67,11 @@ def hold(directory: Path, wait_s: float = 1.0):
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
             return handle
-        except BlockingIOError:
+        except OSError as e:
+            if not isinstance(e, BlockingIOError):  # a file system without locks: run unlocked
+                print(f"rlbr: warning: {directory} cannot be locked ({e.strerror}); a second "
+                      "process on this run would not be refused", file=sys.stderr, flush=True)
+                return handle
             if time.monotonic() >= deadline:
                 handle.close()
                 raise RunInUse(f"run directory {directory} is in use by another process (an "
@@ -77,13 +81,17 @@ def hold(directory: Path, wait_s: float = 1.0):
 
 
 def in_use(directory: Path) -> bool:
-    """Whether another process holds the run directory's lock (tried once and let go at once)."""
+    """Whether another process holds the run directory's lock (tried once and let go at once;
+    never where the file system has no locks)."""
     if not (directory / LOCK).exists():
         return False
-    try:
-        hold(directory, wait_s=0.0).close()
-    except RunInUse:
-        return True
+    with open(directory / LOCK, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        except OSError:
+            return False
     return False
 
 
