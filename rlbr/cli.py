@@ -164,6 +164,36 @@ COMMANDS = {"train": cmd_train, "sweep": cmd_sweep, "report": cmd_report, "bench
             "redistribute": cmd_redistribute}
 
 
+def _docstring_paragraphs() -> None:
+    """Help text that reads as its docstring's paragraphs: tyro joins a field docstring's lines,
+    but keeps a break before every line that starts with a non-letter, which the indentation of a
+    docstring's continuation lines is, so a sentence broke wherever its source line did. Each line
+    is stripped of that indentation first, and one that opens with a bracket or a quote is joined
+    to the line before (a line that starts with '-' or a digit still starts a new line). Where tyro's helper is not found, help is left as tyro writes it."""
+    try:
+        from tyro import _strings
+    except ImportError:
+        return
+    tyro_join = getattr(_strings, "remove_single_line_breaks", None)
+    if tyro_join is None or getattr(tyro_join, "rlbr_strips", False):
+        return
+
+    def join(text: str) -> str:
+        lines: list[str] = []
+        for line in (line.strip() for line in text.split("\n")):
+            if lines and lines[-1] and line[:1] in ("(", "[", "`", "'", '"'):
+                lines[-1] += " " + line  # a bracket or quote at a line's start goes on with it
+            else:
+                lines.append(line)
+        return tyro_join("\n".join(lines))
+
+    join.rlbr_strips = True
+    _strings.remove_single_line_breaks = join
+
+
+_docstring_paragraphs()  # before any help is made: tyro caches each field's text
+
+
 def main(argv: list[str] | None = None) -> int:
     from rlbr.errors import RlbrError
     from rlbr.train.loop import Interrupted

@@ -56,6 +56,14 @@ def test_train_help_is_short_with_the_method_sections_by_name(capsys):
     assert "no section 'nope'" in _error_line(capsys)
 
 
+def test_help_gives_each_docstring_as_its_sentences(capsys, monkeypatch):
+    """A field's help flows as its docstring's sentences, not broken where its source lines end."""
+    monkeypatch.setenv("COLUMNS", "100")
+    assert main(["train", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "discounted:G (the G-discounted sum" in text, text  # broke after "(the" before
+
+
 def test_bench_describes_itself_and_names_its_device(capsys):
     with pytest.raises(SystemExit, match="0"):
         main(["bench", "--help"])

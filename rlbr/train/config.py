@@ -41,8 +41,8 @@ class TrainConfig:
     """oracle, sac, uniform, ircr, rrd, rrd-unbiased, diaster, lrr, rbt, rbt-nobidir, rbt-nostate,
     rbt-none, hc, rnd, shaping, lirpg, or MODULE:NAME for a method that MODULE registers."""
     method_settings: tuple[str, ...] = ()
-    """FIELD=VALUE settings of a method of your own that declares a `Settings` dataclass
-    (Method.Settings), read as YAML; rlbr's methods take theirs as --SECTION.FIELD."""
+    """FIELD=VALUE settings, read as YAML, of a method of your own that declares a dataclass
+    of them as Method.Settings; rlbr's methods take theirs as --SECTION.FIELD."""
     reward_norm: typing.Literal["none", "bag-rate"] = "none"
     """none, or bag-rate: SAC sees each per-step label r as (r - m) / (M - m), with m and M the
     running extrema of R(B)/|B| over every bag closed (ircr's min-max map on the per-step scale),
