@@ -2,6 +2,8 @@
 
     rlbr train --method last_half:last-half --bags fixed:20
     rlbr train --method last_half:last-half --bags fixed:20 --method-settings share=0.25
+    rlbr redistribute LOG.npz --bags fixed:20 --method last_half:last-half --out r.npz \
+        --set "method_settings=[share=0.25]"
 
 rlbr imports the module named before ':' (from the current folder or PYTHONPATH), which registers
 the method named after it. `last-half` gives each bag's reward R(B) in equal shares to the last
@@ -38,6 +40,7 @@ class LastHalfSettings:
 class LastHalf(Method):
     name = "last-half"
     Settings = LastHalfSettings
+    redistributes = True  # labels from the bags alone: `rlbr redistribute` can fit it on logs
 
     def label(self, buffer, bags, lo, hi):
         """Labels for the bags that just closed: add R(B) / k to each of the bag's last

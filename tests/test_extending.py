@@ -22,6 +22,7 @@ from rlbr.experiments.sweep.spec import load_sweep
 from rlbr.methods import METHODS, RunFacts
 from rlbr.train.loop import train
 from rlbr.train.rundir import read_csv, scalars
+from test_offline import arrays
 from test_train import TINY_FLAGS, _error_line, run_dir, tiny
 
 REPO = Path(__file__).parent.parent
@@ -82,6 +83,23 @@ def test_a_sweep_gives_method_settings_to_the_methods_that_declare_them(tmp_path
     assert sorted((r.config.method, r.config.method_settings) for r in runs) == [
         ("last_half:last-half", ("share=0.25",)), ("last_half:last-half", ("share=1",)),
         ("uniform", ()), ("uniform", ())]
+
+
+def test_rlbr_redistribute_fits_a_method_of_your_own_on_logged_data(tmp_path, from_examples,
+                                                                   capsys):
+    """`rlbr redistribute --method MODULE:NAME` with its settings: every bag's labels sum to its
+    reward, on the last quarter of its steps."""
+    np.savez(tmp_path / "log.npz", **arrays())
+    out = tmp_path / "r.npz"
+    assert main(["redistribute", str(tmp_path / "log.npz"), "--bags", "fixed:10", "--method",
+                 "last_half:last-half", "--set", "method_settings=[share=0.25]", "--out",
+                 str(out)]) == 0
+    result = np.load(out)
+    np.testing.assert_allclose(result["bag_sum_hat"], result["bag_reward"], rtol=1e-5)
+    for start, end in zip(result["bag_start"], result["bag_end"]):
+        paid = int(np.ceil(0.25 * (end - start + 1)))
+        assert not result["reward_hat"][start:end + 1 - paid].any()
+    assert "fitted last_half:last-half" in capsys.readouterr().out
 
 
 def _load_example(name: str):

@@ -270,7 +270,7 @@ def test_refused_methods_and_outputs(tmp_path, capsys, minari_log):
     np.savez(tmp_path / "log.npz", **arrays())
     log = [str(tmp_path / "log.npz"), "--bags", "fixed:10"]
     for args, words in (
-            (["--method", "hc", "--out", str(tmp_path / "o.npz")], "rlbr redistribute fits"),
+            (["--method", "hc", "--out", str(tmp_path / "o.npz")], "needs an agent or an environment"),
             (["--method", "uniform", "--out", str(tmp_path / "o.txt")], "ending in .npz"),
             (["--method", "uniform", "--out", "minari:rlbr-test/log-v0"], "already exists"),
             (["--method", "rrd", "--set", "rbt.lr=1e-3", "--out", str(tmp_path / "o.npz")],

@@ -20,7 +20,7 @@ from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
 from rlbr.methods.diagnostics import pearson
 from rlbr.offline.data import MINARI, LoggedData, load
-from rlbr.offline.fit import Prediction, fit, offline_config, offline_methods
+from rlbr.offline.fit import Prediction, check_offline, fit, offline_config, offline_methods
 
 
 def parser() -> argparse.ArgumentParser:
@@ -36,7 +36,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--bags", metavar="SPEC", help="bag protocol cutting the step rewards "
                    "(as rlbr train --bags); leave out for explicit bags")
     p.add_argument("--method", required=True, metavar="NAME",
-                   help=f"one of {', '.join(offline_methods())}")
+                   help=f"one of {', '.join(offline_methods())}, or MODULE:NAME for a method "
+                        "of your own that sets Method.redistributes")
     p.add_argument("--out", required=True, metavar="OUT",
                    help="an .npz (reward_hat, reward_std where the method has one, bag_sum_hat)"
                         " or minari:NEW_NAME (a new local dataset with the rewards replaced)")
@@ -111,9 +112,10 @@ def cmd_redistribute(args: list[str]) -> int:
     from rlbr.train.config import refuse_unread_section, with_assignment
 
     opts = parser().parse_args(args)
-    if opts.method not in offline_methods():
-        raise RlbrError(f"--method {opts.method!r}: rlbr redistribute fits "
-                        f"{', '.join(offline_methods())}")
+    try:
+        check_offline(opts.method)
+    except RlbrError as e:
+        raise RlbrError(f"--method: {e}") from None
     config = offline_config()
     for item in opts.set:
         refuse_unread_section(opts.method, item.split(".", 1)[0], f"--set {item}")

@@ -16,13 +16,28 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from rlbr.errors import RlbrError
-from rlbr.methods import METHODS, Method
+from rlbr.methods import METHODS, Method, get_method
 from rlbr.offline.data import LoggedData
 
 
 def offline_methods() -> list[str]:
     """Names of the methods rlbr.offline can fit (Method.redistributes)."""
     return [name for name, cls in METHODS.items() if cls.redistributes]
+
+
+def check_offline(method: str) -> type[Method]:
+    """The class of a method rlbr.offline can fit: a registered name, or MODULE:NAME of a method
+    of your own (imported first) that sets Method.redistributes."""
+    module, _, name = method.rpartition(":")
+    if not module and method not in METHODS:
+        raise RlbrError(f"unknown method {method!r} (choose from {', '.join(offline_methods())} "
+                        "or MODULE:NAME)")
+    cls = get_method(method)
+    if not cls.redistributes:
+        raise RlbrError(f"method {method!r} needs an agent or an environment; rlbr.offline fits "
+                        f"{', '.join(offline_methods())}, or a method of your own that sets "
+                        "Method.redistributes")
+    return cls
 
 
 class Prediction(NamedTuple):
@@ -117,11 +132,7 @@ def fit(method: str, data: LoggedData, *, steps: int = 1000, seed: int = 0,
     method is used (default: `offline_config()`); its `method`, `seed` and `bags` are set
     here (`bags` to `traj` when the bags are explicit, so that rbt's window grows to the longest
     bag as with whole-episode bags)."""
-    if method not in METHODS:
-        raise RlbrError(f"unknown method {method!r} (choose from {', '.join(offline_methods())})")
-    if not METHODS[method].redistributes:
-        raise RlbrError(f"method {method!r} needs an agent or an environment; rlbr.offline fits "
-                        f"{', '.join(offline_methods())}")
+    check_offline(method)
     if steps < 0:
         raise RlbrError(f"steps must be >= 0, got {steps}")
     from rlbr.train.config import build_method
