@@ -133,6 +133,19 @@ def test_markdown_marks_every_run_that_did_not_finish(runs):
     assert "rbt on Ant-v5 broad seed 1: missing (never started)" in text
 
 
+def test_many_runs_never_started_are_counted_per_column(tmp_path):
+    """A campaign that has only begun: its runs never started are counted, not listed."""
+    root = tmp_path / "runs"
+    make_run(root, "Hopper-v5", "narrow", "rbt", 0, 5.0)
+    (root / "c.sweep.json").write_text(json.dumps({"name": "c", "runs": [
+        {"dir": f"Hopper-v5/narrow/{m}/seed{s}", "variant": "",
+         "config": {"env": "Hopper-v5", "bags": "narrow", "method": m, "seed": s, "steps": 1000,
+                    "out": str(root)}} for m in ("rbt", "sac") for s in range(4)]}))
+    text = to_markdown(make_table(gather(root)))
+    assert "Not finished (7 runs):" in text and "- 7 runs never started: rbt 3, sac 4" in text
+    assert "missing (never started)" not in text
+
+
 def test_latex_and_csv(runs):
     table = make_table(gather(runs), paper_order=True)
     latex = to_latex(table, "Table A")

@@ -189,9 +189,17 @@ def cell_text(cell: Cell | None, bold: tuple[str, str] = ("", "")) -> str:
     return text
 
 
+LISTED_MISSING = 5
+"""Runs never started that are named one by one; more are counted per column."""
+
+
 def status_lines(table: Table) -> list[str]:
-    lines = []
+    """A line per failed or unfinished run, and per run never started (counted per column where
+    more than LISTED_MISSING are, as in a campaign that has only begun)."""
+    lines, missing = [], [r for r in table.not_finished() if r.status == "missing"]
     for record in table.not_finished():
+        if record.status == "missing" and len(missing) > LISTED_MISSING:
+            continue
         c = record.config
         what = {"failed": f"failed: {record.error}" if record.error else "failed",
                 "unfinished": (f"unfinished at step {int(record.curve[0][-1])} of {c['steps']}"
@@ -199,6 +207,12 @@ def status_lines(table: Table) -> list[str]:
                 "missing": "missing (never started)"}[record.status]
         lines.append(f"{record.label} on {c['env']} {c['bags']} seed {c['seed']}: {what} "
                      f"({os.path.relpath(record.dir)})")
+    if len(missing) > LISTED_MISSING:
+        counts: dict[str, int] = {}
+        for record in missing:
+            counts[record.label] = counts.get(record.label, 0) + 1
+        lines.append(f"{len(missing)} runs never started: "
+                     + ", ".join(f"{label} {n}" for label, n in counts.items()))
     return lines
 
 
@@ -212,7 +226,8 @@ def to_markdown(table: Table, title: str | None = None) -> str:
     out += ["", *notes(table)]
     lines = status_lines(table)
     if lines:
-        out += ["", f"Not finished ({len(lines)} runs):", ""] + [f"- {line}" for line in lines]
+        out += ["", f"Not finished ({len(table.not_finished())} runs):", ""]
+        out += [f"- {line}" for line in lines]
     return "\n".join(out) + "\n"
 
 
@@ -228,7 +243,7 @@ def to_latex(table: Table, title: str | None = None) -> str:
     unfinished = status_lines(table)
     text = " ".join([f"{title or table.title}.", *notes(table)])
     if unfinished:
-        text += f" {len(unfinished)} runs did not finish."
+        text += f" {len(table.not_finished())} runs did not finish."
     out = [r"% needs \usepackage{booktabs}", r"\begin{table}[t]", r"\centering",
            rf"\caption{{{tex(text)}}}", r"\begin{tabular}{ll" + "r" * len(table.columns) + "}",
            r"\toprule", "env & bags & " + " & ".join(tex(c) for c in table.columns) + r" \\",
