@@ -4,8 +4,8 @@
 # (benchmarks/commit_runs.sh), and a rerun skips them.
 #   core 0: Table A (experiments/cpu-table-a.yaml, 96 runs); beside it the 12 sbx peer runs
 #           (benchmarks/peer, its own venv; unfinished ones start over).
-#   core 1: the bag-reward sweeps (experiments/bag-reward.yaml, bag-reward-max.yaml,
-#           bag-reward-sum.yaml, 36 runs),
+#   core 1: the bag-reward sweeps (experiments/bag-reward.yaml, bag-reward-sum.yaml,
+#           bag-reward-max.yaml, 48 runs),
 #           then Table B (experiments/cpu-table-b.yaml, 48 runs), whose rbt runs on whole
 #           1000-step episodes are the campaign's dearest.
 # Usage: bash benchmarks/campaign.sh [CODE]
@@ -25,8 +25,8 @@ cd "$code"
 nohup setsid bash -c "$(sweep 0 cpu-table-a.yaml "$results/cpu-tables/table-a")" \
   > "$logs/core0.log" 2>&1 &
 nohup setsid bash -c "$(sweep 1 bag-reward.yaml "$results/bag-reward"); \
-  $(sweep 1 bag-reward-max.yaml "$results/bag-reward"); \
   $(sweep 1 bag-reward-sum.yaml "$results/bag-reward"); \
+  $(sweep 1 bag-reward-max.yaml "$results/bag-reward"); \
   $(sweep 1 cpu-table-b.yaml "$results/cpu-tables/table-b")" > "$logs/core1.log" 2>&1 &
 if [ -x "$repo/benchmarks/peer/.venv/bin/python" ]; then
   nohup setsid nice -n 10 taskset -c 0 "$repo/benchmarks/peer/.venv/bin/python" \

@@ -126,7 +126,7 @@ def test_paper_specs_parse(tmp_path, monkeypatch):
                 "fixed-length": 8 * 7 * 7 * 6, "ablation": 4 * 4 * 6, "sensitivity": 3 * 3 * 3,
                 "case-study": 1, "sparse-baselines": 2 * 4 * 6, "cpu-example": 2 * 2 * 4 * 2,
                 "reward-norm": 4 * 5 * 2, "bag-reward": 4 * 3 * 2, "bag-reward-max": 3 * 3,
-                "bag-reward-sum": 3,
+                "bag-reward-sum": 5 * 3,
                 "cpu-table-a": 4 * 8 * 3, "cpu-table-b": 2 * 8 * 3, "learning-pendulum": 10 * 5, "learning-hopper": 10 * 5,
                 "learning-walker": 5 * 5}
     specs = sorted((REPO / "experiments").glob("*.yaml"))
