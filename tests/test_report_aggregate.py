@@ -59,6 +59,24 @@ def test_without_a_random_return_the_note_says_oracle_only(tmp_path):
     assert "score / oracle: no run records a random policy's return" in agg.to_markdown(result)
 
 
+def test_a_row_of_another_bag_reward_takes_the_oracle_of_its_sums(tmp_path):
+    """The oracle reads the true step reward, not the bags: one oracle, in the sums' row, serves
+    the rows of mean bags too."""
+    root = tmp_path / "runs"
+    (root / "v.sweep.json").parent.mkdir(parents=True)
+    (root / "v.sweep.json").write_text('{"name": "v", "runs": []}')  # the variants: one table
+    for seed in range(2):
+        make_run(root / "sum", "Hopper-v5", "fixed:100", "oracle", seed, 200.0)
+        make_run(root / "sum", "Hopper-v5", "fixed:100", "rrd", seed, 100.0)
+        make_run(root / "mean", "Hopper-v5", "fixed:100", "rrd", seed, 50.0, bag_reward="mean")
+    result = agg.normalise(tables(root))
+    expected = {"fixed:100": 0.5, "fixed:100, mean": 0.25}  # 100 / 200 and 50 / 200
+    columns = [result.tasks[i][2] for i in result.method_tasks["rrd"]]
+    assert sorted(columns) == sorted(expected)
+    np.testing.assert_allclose(result.scores["rrd"], [[expected[c] for c in columns]] * 2)
+    assert not result.left_out
+
+
 def test_iqm_and_mean_of_a_known_set_with_intervals_that_bracket_them(tmp_path):
     """Normalised scores 1..7 and 100: the IQM drops the two lowest and two highest (4.5), the
     mean does not (16)."""

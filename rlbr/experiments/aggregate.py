@@ -3,8 +3,10 @@
 
 A task is one row of a per-task table: (sweep output, env, bags). Each run's score is divided by
 the task's reference: `(score - random) / (oracle - random)`, with `oracle` the mean score of the
-task's `oracle` runs (SAC on the true dense reward) and `random` a random policy's return where
-the task's runs record one (`random_return` in summary.json), else 0, so that the score is
+task's `oracle` runs (SAC on the true dense reward; a row of another bag reward than the sum
+takes the oracle of its env and bags under sums, as the oracle reads no bags) and `random` a
+random policy's return where the task's runs record one (`random_return` in summary.json), else
+0, so that the score is
 `score / oracle`. A task without finished oracle runs, or whose oracle mean is not above its
 random return (a ratio that would reverse the order), is left out and named in the notes.
 
@@ -67,14 +69,28 @@ class Aggregate:
         return list(self.scores)
 
 
+def _oracles(table: Table, row: tuple[str, str]) -> list[str]:
+    return [c for c in table.columns if table.column_method(c) == "oracle"
+            and (row, c) in table.cells and table.cells[row, c].scores]
+
+
+def _sum_row(table: Table, row: tuple[str, str]) -> tuple[str, str] | None:
+    """The row of the same env and bags under sums, for a row of another bag reward."""
+    bags = {r.config["bags"] for r in table.records if r.row == row}
+    base = (row[0], bags.pop()) if len(bags) == 1 else None
+    return base if base != row and base in table.rows else None
+
+
 def normalise(tables: list[Table]) -> Aggregate:
     """Normalised scores of every method on every task with a reference (module docstring)."""
     tasks, per_method, left_out, random_recorded, references = [], {}, [], False, set()
     for table in tables:
         for row in table.rows:
             name = f"{row[0]} {row[1]}" + (f" ({table.group})" if table.group else "")
-            oracles = [c for c in table.columns if table.column_method(c) == "oracle"
-                       and (row, c) in table.cells and table.cells[row, c].scores]
+            oracle_row, oracles = row, _oracles(table, row)
+            base = _sum_row(table, row)
+            if not oracles and base is not None:  # the oracle reads no bags: the sums' serves
+                oracle_row, oracles = base, _oracles(table, base)
             if len(oracles) != 1:
                 why = "several oracle settings" if oracles else "no finished oracle run"
                 left_out.append(f"{name}: {why}")
@@ -83,7 +99,7 @@ def normalise(tables: list[Table]) -> Aggregate:
                        if r.row == row and r.random_return is not None]
             random = float(np.mean(randoms)) if randoms else 0.0
             random_recorded |= bool(randoms)
-            oracle = table.cells[row, oracles[0]].mean
+            oracle = table.cells[oracle_row, oracles[0]].mean
             if oracle <= random:
                 left_out.append(f"{name}: oracle mean {oracle:.2f} not above the random return "
                                 f"{random:.2f}")
