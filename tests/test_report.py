@@ -209,6 +209,10 @@ def test_a_bag_reward_other_than_the_sum_makes_a_row_of_its_own(tmp_path):
     assert sorted(table.columns) == ["rrd", "uniform"]
     assert sorted(table.rows) == [("Hopper-v5", "fixed:100"), ("Hopper-v5", "fixed:100, mean")]
     assert table.cells[("Hopper-v5", "fixed:100, mean"), "rrd"].mean == 1.5
+    make_run(root / "b", "Hopper-v5", "fixed:100", "lrr", 0, None, status="unfinished",
+             bag_reward="mean")
+    assert "lrr on Hopper-v5 fixed:100, mean seed 0: unfinished" in to_markdown(
+        make_table(gather(root)))
 
 
 def test_a_method_of_your_own_gets_a_column_per_method_settings(tmp_path):

@@ -205,7 +205,7 @@ def status_lines(table: Table) -> list[str]:
                 "unfinished": (f"unfinished at step {int(record.curve[0][-1])} of {c['steps']}"
                                if record.curve is not None else "unfinished, no evaluation yet"),
                 "missing": "missing (never started)"}[record.status]
-        lines.append(f"{record.label} on {c['env']} {c['bags']} seed {c['seed']}: {what} "
+        lines.append(f"{record.label} on {c['env']} {record.row[1]} seed {c['seed']}: {what} "
                      f"({os.path.relpath(record.dir)})")
     if len(missing) > LISTED_MISSING:
         counts: dict[str, int] = {}
