@@ -133,6 +133,16 @@ def test_markdown_marks_every_run_that_did_not_finish(runs):
     assert "rbt on Ant-v5 broad seed 1: missing (never started)" in text
 
 
+def test_a_row_being_written_is_not_read_as_a_result(tmp_path):
+    """A report of a run in progress may read eval.csv while a row is half written."""
+    directory = make_run(tmp_path / "runs", "Pendulum-v1", "traj", "uniform", 0, -150.0,
+                         status="unfinished")
+    with open(directory / "eval.csv", "a") as f:
+        f.write("1500,-1")  # no newline yet
+    (record,) = gather(tmp_path / "runs")
+    assert record.curve[0].tolist() == [500, 1000] and record.curve[1][-1] == -150.0
+
+
 def test_many_runs_never_started_are_counted_per_column(tmp_path):
     """A campaign that has only begun: its runs never started are counted, not listed."""
     root = tmp_path / "runs"

@@ -92,12 +92,14 @@ def read_run(directory: Path, config: dict) -> RunRecord:
     status = {"finished": "finished", "failed": "failed"}.get(summary.get("status"), "unfinished")
     curve = None
     try:
-        with open(directory / "eval.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
+        text = (directory / "eval.csv").read_text()
+        if not text.endswith("\n"):  # a row being written as we read: not a row yet
+            text = text[:text.rfind("\n") + 1]
+        rows = list(csv.DictReader(text.splitlines()))
         if rows:
             curve = (np.array([int(r["env_step"]) for r in rows]),
                      np.array([float(r["return_mean"]) for r in rows]))
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, TypeError):
         pass
     if status == "finished" and curve is None:
         status = "unfinished"  # a summary without evaluations is not a result
