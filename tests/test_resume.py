@@ -88,14 +88,14 @@ def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path, capsys
         for name in sorted(pending):
             assert procs[name].poll() is None, (name, procs[name].communicate())
             if ready(name):
-                if name == "killed":
+                if name == "killed":  # frozen (its lock held) while a second process tries it
+                    procs[name].send_signal(signal.SIGSTOP)
                     before = {p.name: p.read_bytes() for p in dirs[name].iterdir() if p.is_file()}
                     again = ["train", "--out", str(tmp_path / name), "--resume", *cuts[name][1]]
                     assert main(again) == 2
                     assert "is in use by another process" in _error_line(capsys)
                     after = {p.name: p.read_bytes() for p in dirs[name].iterdir() if p.is_file()}
-                    assert set(before) <= set(after)  # nothing removed, the spec untouched
-                    assert after["spec.json"] == before["spec.json"]
+                    assert after == before  # nothing written, nothing removed
                 procs[name].send_signal(cuts[name][0])
                 pending.discard(name)
         assert time.time() < deadline, f"never ready: {sorted(pending)}"
