@@ -169,7 +169,8 @@ def _docstring_paragraphs() -> None:
     but keeps a break before every line that starts with a non-letter, which the indentation of a
     docstring's continuation lines is, so a sentence broke wherever its source line did. Each line
     is stripped of that indentation first, and one that opens with a bracket or a quote is joined
-    to the line before (a line that starts with '-' or a digit still starts a new line). Where tyro's helper is not found, help is left as tyro writes it."""
+    to the line before (a line that starts with '-' or a digit still starts a new line). Where
+    tyro's helper is not found, help is left as tyro writes it."""
     try:
         from tyro import _strings
     except ImportError:

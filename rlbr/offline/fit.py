@@ -28,8 +28,7 @@ def offline_methods() -> list[str]:
 def check_offline(method: str) -> type[Method]:
     """The class of a method rlbr.offline can fit: a registered name, or MODULE:NAME of a method
     of your own (imported first) that sets Method.redistributes."""
-    module, _, name = method.rpartition(":")
-    if not module and method not in METHODS:
+    if ":" not in method and method not in METHODS:
         raise RlbrError(f"unknown method {method!r} (choose from {', '.join(offline_methods())} "
                         "or MODULE:NAME)")
     cls = get_method(method)

@@ -229,18 +229,18 @@ def load_sweep(spec: str | Path, out: str | Path | None = None, scale: float | N
         except RlbrError as e:
             raise RlbrError(f"{doc.path}:{settings_line.start_mark.line + 1}: "
                             f"{settings_line.value}: {e}") from None
+        # method_settings go to the methods that declare Settings; the others get none
+        own = {m: config.method_settings if get_method(m).Settings else () for m, _ in methods}
         for method, node in methods:
             try:
                 check_reward_norm(config.reward_norm, method)
                 check_bag_reward(config.bag_reward, method)
-                own_settings(get_method(method), config.method_settings
-                             if get_method(method).Settings else ())
+                own_settings(get_method(method), own[method])
             except RlbrError as e:
                 raise doc.error(node, "methods", str(e)) from None
         for (env, _), (bag, _), (method, _), (seed, _) in itertools.product(envs, bags, methods, seeds):
-            own = config.method_settings if get_method(method).Settings else ()  # others: none
             runs.append(Run(dataclasses.replace(
-                config, env=env, bags=bag, method=method, seed=seed, method_settings=own,
+                config, env=env, bags=bag, method=method, seed=seed, method_settings=own[method],
                 out=str(root / label if label else root), resume=True, no_progress=True), label))
 
     slurm = SlurmOptions()
