@@ -1,4 +1,4 @@
-"""The `rlbr` command line: train, sweep, report, bench.
+"""The `rlbr` command line: train, eval, sweep, report, bench, redistribute.
 
 Bad input ends in one line, `rlbr: error: ...`, and exit code 2; an interrupted run ends after its
 checkpoint with 128 + the signal number, as a shell would report it.
@@ -10,12 +10,15 @@ import dataclasses
 import os
 import sys
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "egl")  # osmesa crashes `import mujoco` on some machines
 
 USAGE = """usage: rlbr COMMAND [options]
 
 commands:
   train   train one run (rlbr train --help)
+  eval    run a trained run's policy: returns, videos (rlbr eval --help)
   sweep   run a grid of runs from a YAML spec, here or on SLURM (rlbr sweep --help)
   report  tables and plots of run directories (rlbr report --help)
   bench   time the env, the buffer, SAC updates and the whole loop (rlbr bench --help)
@@ -160,8 +163,51 @@ def cmd_redistribute(args: list[str]) -> int:
     return redistribute(args)
 
 
-COMMANDS = {"train": cmd_train, "sweep": cmd_sweep, "report": cmd_report, "bench": cmd_bench,
-            "redistribute": cmd_redistribute}
+def cmd_eval(args: list[str]) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="rlbr eval",
+        description="Run the deterministic policy of a run's latest checkpoint on the true "
+                    "reward: its return per episode, and videos with --video. On a finished "
+                    "run's defaults the returns are those of the last row of its eval.csv.")
+    p.add_argument("run", metavar="RUN_DIR",
+                   help="a run directory (<out>/<env>/<bags>/<method>/seed<k>)")
+    p.add_argument("--episodes", type=int, help="episodes (default: the run's eval_episodes)")
+    p.add_argument("--seed", type=int, help="evaluation seed: the start states (default: the "
+                                            "run's, those of its evaluations)")
+    p.add_argument("--video", metavar="DIR", help="record episode i as DIR/eval<i>-episode-0.mp4 "
+                                                  "(a new or empty folder; needs moviepy: "
+                                                  "pip install 'rlbr[video]')")
+    a = p.parse_args(args)
+    from pathlib import Path
+
+    from rlbr.errors import RlbrError
+    from rlbr.train.rundir import device
+    from rlbr.train.trained import check_video, load_run
+
+    if a.episodes is not None and a.episodes < 1:
+        raise RlbrError(f"--episodes {a.episodes}: expected at least 1")
+    if a.seed is not None and a.seed < 0:
+        raise RlbrError(f"--seed {a.seed}: expected a seed of at least 0")
+    if a.video is not None:
+        check_video(Path(a.video))
+    run = load_run(a.run)
+    c = run.config
+    state = "finished" if run.finished else "not finished"
+    bags = c.bags if c.bag_reward == "sum" else f"{c.bags}, bag reward {c.bag_reward}"
+    print(f"rlbr: {run.directory}: {c.method} on {c.env}, {bags}, seed {c.seed}, checkpoint at "
+          f"step {run.env_step} ({state}), on device {device()}", flush=True)
+    returns = run.evaluate(episodes=a.episodes, seed=a.seed, video=a.video)
+    std = f"sample std {np.std(returns, ddof=1):.2f}" if len(returns) > 1 else "one episode"
+    print("returns: " + " ".join(f"{r:.2f}" for r in returns))
+    print(f"return {np.mean(returns):.2f} ({std}) over {len(returns)} episodes"
+          + (f"; videos in {a.video}" if a.video else ""))
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "sweep": cmd_sweep, "report": cmd_report,
+            "bench": cmd_bench, "redistribute": cmd_redistribute}
 
 
 def _docstring_paragraphs() -> None:

@@ -25,9 +25,11 @@ from rlbr.methods.lirpg import LIRPGConfig
 from rlbr.methods.lrr import LRRConfig
 from rlbr.methods.rbt import RBTConfig
 from rlbr.pytrees import restore_pytree
-from rlbr.train.config import SAVED_BEFORE_FIELD, TrainConfig, from_saved, resumed_config
+from rlbr.train.config import (SAVED_BEFORE_FIELD, TrainConfig, from_saved, recorded,
+                               resumed_config)
 from rlbr.train.loop import evaluation_envs, random_returns, train
 from rlbr.train.rundir import read_csv, run_path
+from rlbr.train.trained import load_run
 
 TINY = dict(env="Pendulum-v1", bags="fixed:20", steps=600, start_steps=200, update_every=50,
             eval_every=300, eval_episodes=2, log_every=100, checkpoint_every=250,
@@ -100,6 +102,13 @@ def test_every_method_trains_end_to_end(tmp_path, method):
         assert np.isfinite(data["predicted"]).all() and int(data["env_step"]) == 400
         for start, end, reward in data["bags"]:
             assert np.isclose(data["step_reward"][int(start):int(end) + 1].sum(), reward, atol=1e-3)
+    # Loaded for use (rlbr.load_run, rlbr eval), the run's policy scores its last evaluation:
+    # the agent and the method's state come back from the checkpoint as the run left them.
+    run = load_run(run_dir(config))
+    assert run.finished and run.env_step == 400 and recorded(run.config) == recorded(config)
+    returns = run.evaluate()
+    assert float(np.mean(returns)) == float(rows[0]["return_mean"])
+    assert " ".join(f"{r:.6g}" for r in returns) == rows[0]["returns"]
 
 
 def test_summary_records_the_random_policy_return_from_the_evaluation_start_states(tmp_path):

@@ -67,7 +67,18 @@ def load(run_dir: Path, capacity: int | None = None) -> tuple[dict, dict, Replay
     them), state (agent and method state dicts) and replay buffer (grown to `capacity` if that
     is larger, as an extended run's is); for `restore` and for offline use (benchmarks,
     diagnostics)."""
+    meta, state = load_state(run_dir)
+    buffer = ReplayBuffer.load(Path(run_dir) / "checkpoint" / "buffer", meta["buffer_save"],
+                               capacity)
+    return meta, state, buffer
+
+
+def load_state(run_dir: Path) -> tuple[dict, dict]:
+    """The verified metadata and state (agent and method state dicts) of a run's checkpoint,
+    without its replay buffer: all that acting with the trained policy needs (rlbr.load_run)."""
     d = Path(run_dir) / "checkpoint"
+    if not (d / "checkpoint.json").exists():
+        raise RlbrError(f"{run_dir} holds no checkpoint")
     meta = _read_meta(d)
     try:
         blob = (d / meta["state_file"]).read_bytes()
@@ -75,8 +86,7 @@ def load(run_dir: Path, capacity: int | None = None) -> tuple[dict, dict, Replay
         raise RlbrError(f"checkpoint {d} is missing its state file ({e})") from None
     if zlib.crc32(blob) != meta["state_crc32"]:
         raise RlbrError(f"checkpoint {d}: {meta['state_file']} fails its checksum; refusing it")
-    buffer = ReplayBuffer.load(d / "buffer", meta["buffer_save"], capacity)
-    return meta, serialization.msgpack_restore(blob), buffer
+    return meta, serialization.msgpack_restore(blob)
 
 
 def restore(run_dir: Path, capacity: int) -> tuple[dict, ReplayBuffer]:

@@ -335,9 +335,10 @@ def evaluate(method, agent, envs, seed: int) -> np.ndarray:
     return returns
 
 
-def evaluation_envs(env: str, seed: int, episodes: int) -> list:
+def evaluation_envs(env: str, seed: int, episodes: int, render_mode: str | None = None) -> list:
     """The envs `evaluate` steps, one per episode, on the true dense reward."""
-    return [make_env(env, bags="dense", seed=seed + 42) for _ in range(episodes)]
+    return [make_env(env, bags="dense", seed=seed + 42, render_mode=render_mode)
+            for _ in range(episodes)]
 
 
 class RandomPolicy:
