@@ -139,6 +139,11 @@ class Method:
         settled bags, nothing else; returns mean metrics. Methods that only label have none."""
         return {}
 
+    def prepare(self, buffer: ReplayBuffer) -> None:
+        """rlbr.offline sets the method on logged steps, before labelling, fitting or predicting
+        on them: a method whose shapes follow the bags (rbt's window) sizes them to these bags
+        here, which matters for a model trained online on other bags (rlbr.offline.from_run)."""
+
     def predict_std(self, buffer: ReplayBuffer, lo: int, hi: int) -> np.ndarray | None:
         """The standard deviation of r̂ on the live settled absolute steps [lo, hi), for methods
         whose model has one (it becomes `reward_std` of rlbr redistribute); None otherwise."""

@@ -20,7 +20,8 @@ from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
 from rlbr.methods.diagnostics import pearson
 from rlbr.offline.data import MINARI, LoggedData, load
-from rlbr.offline.fit import Prediction, check_offline, fit, offline_config, offline_methods
+from rlbr.offline.fit import (Prediction, check_offline, fit, from_run, offline_config,
+                              offline_methods)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -35,13 +36,18 @@ def parser() -> argparse.ArgumentParser:
                         "stored Minari dataset (its rewards cut by --bags)")
     p.add_argument("--bags", metavar="SPEC", help="bag protocol cutting the step rewards "
                    "(as rlbr train --bags); leave out for explicit bags")
-    p.add_argument("--method", required=True, metavar="NAME",
-                   help=f"one of {', '.join(offline_methods())}, or MODULE:NAME for a method "
-                        "of your own that sets Method.redistributes")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--method", metavar="NAME",
+                       help=f"one of {', '.join(offline_methods())}, or MODULE:NAME for a "
+                            "method of your own that sets Method.redistributes")
+    which.add_argument("--from-run", metavar="RUN_DIR",
+                       help="instead of a new model, the reward model that a training run "
+                            "learned online (its latest checkpoint), with the run's settings; "
+                            "--steps fits it further on DATA (default 0: as the run left it)")
     p.add_argument("--out", required=True, metavar="OUT",
                    help="an .npz (reward_hat, reward_std where the method has one, bag_sum_hat)"
                         " or minari:NEW_NAME (a new local dataset with the rewards replaced)")
-    p.add_argument("--steps", type=int, default=1000, help="gradient steps (default 1000)")
+    p.add_argument("--steps", type=int, help="gradient steps (default 1000; 0 with --from-run)")
     p.add_argument("--seed", type=int, default=0, help="model, sampling and bag-cutting seed")
     p.add_argument("--exact-sum", action="store_true",
                    help="project r̂ so that each bag's r̂ sums exactly to its reward: the "
@@ -108,26 +114,50 @@ def write_minari(name: str, data: LoggedData, reward: np.ndarray, method: str) -
             description=f"{data.source} with its rewards redistributed from bags by {method}")
 
 
+def _trained(opts):
+    """The run of --from-run, refused before any data is read when it cannot redistribute or
+    when method settings are given (the run's are kept)."""
+    from rlbr.train.trained import load_run
+
+    if opts.set:
+        raise RlbrError(f"--set {opts.set[0]}: --from-run keeps the run's settings")
+    run = load_run(opts.from_run)
+    if not run.method.redistributes:
+        raise RlbrError(f"--from-run: the run's method {run.method.name} learns no reward for "
+                        f"logged steps (rlbr redistribute applies {', '.join(offline_methods())})")
+    return run
+
+
 def cmd_redistribute(args: list[str]) -> int:
     from rlbr.train.config import refuse_unread_section, with_assignment
 
     opts = parser().parse_args(args)
-    try:
-        check_offline(opts.method)
-    except RlbrError as e:
-        raise RlbrError(f"--method: {e}") from None
-    config = offline_config()
-    for item in opts.set:
-        refuse_unread_section(opts.method, item.split(".", 1)[0], f"--set {item}")
-        config = with_assignment(config, item)
+    if opts.steps is None:
+        opts.steps = 1000 if opts.from_run is None else 0
+    if opts.from_run is not None:
+        run = _trained(opts)
+        method, what = run.method.name, f"{run.method.name} of {run.directory}"
+    else:
+        try:
+            check_offline(opts.method)
+        except RlbrError as e:
+            raise RlbrError(f"--method: {e}") from None
+        config = offline_config()
+        for item in opts.set:
+            refuse_unread_section(opts.method, item.split(".", 1)[0], f"--set {item}")
+            config = with_assignment(config, item)
+        method = what = opts.method
     check_out(opts.out)
     data = load(opts.data, opts.bags, opts.seed)
     start = time.perf_counter()
-    model = fit(opts.method, data, steps=opts.steps, seed=opts.seed, config=config)
+    if opts.from_run is not None:
+        model = from_run(run, data, steps=opts.steps, seed=opts.seed)
+    else:
+        model = fit(opts.method, data, steps=opts.steps, seed=opts.seed, config=config)
     prediction = model.predict(exact=opts.exact_sum)
     seconds = time.perf_counter() - start
     episodes = len(data.episodes())
-    print(f"rlbr: fitted {opts.method} on {data.num_steps} steps ({episodes} episodes), "
+    print(f"rlbr: fitted {what} on {data.num_steps} steps ({episodes} episodes), "
           f"{len(data.bag_start)} bags, {opts.steps} gradient steps in {seconds:.1f} s")
     if data.rewards is not None:
         print(f"rlbr: Pearson r of r̂ with the true step rewards: "
@@ -135,7 +165,7 @@ def cmd_redistribute(args: list[str]) -> int:
     error = np.abs(prediction.bag_sum_hat - data.bag_reward).mean()
     print(f"rlbr: mean |bag sum of r̂ - bag reward|: {error:.4g}")
     if opts.out.startswith(MINARI):
-        write_minari(opts.out[len(MINARI):], data, prediction.reward_hat, opts.method)
+        write_minari(opts.out[len(MINARI):], data, prediction.reward_hat, method)
     else:
         write_npz(Path(opts.out), data, prediction)
     print(f"rlbr: wrote {opts.out}")

@@ -4,6 +4,8 @@
 label them as the training loop would (`Method.receive`), and runs the method's own reward-model
 training for the given gradient steps (`Method.fit_bags`): the same code a training run uses,
 with no agent and no environment. The fitted model predicts r̂ on these or other logged steps.
+`from_run` starts instead from the reward model a training run learned online, to apply it to
+logged steps as it is or after more fitting on them.
 """
 
 from __future__ import annotations
@@ -84,6 +86,7 @@ class Fitted:
     def __post_init__(self):
         self.buffer = self.data.to_buffer()
         self.method.attach(self.buffer)
+        self.method.prepare(self.buffer)
         self.method.receive(self.buffer, self.buffer.bags(), 0, self.buffer.settled)
 
     def train(self, steps: int) -> dict[str, float]:
@@ -100,6 +103,8 @@ class Fitted:
         (rbt), the label of a method that learns no r̂ (uniform, ircr)."""
         data = self.data if data is None else data
         buffer = self.buffer if data is self.data else data.to_buffer()
+        if buffer is not self.buffer:
+            self.method.prepare(buffer)
         n = data.num_steps
         reward = self.method.predict(buffer, 0, n)
         if reward is None:
@@ -140,5 +145,31 @@ def fit(method: str, data: LoggedData, *, steps: int = 1000, seed: int = 0,
     config = dataclasses.replace(config, method=method, seed=seed, bags=data.bag_spec or "traj")
     model = Fitted(build_method(config, data.obs.shape[1], data.actions.shape[1]), data,
                    np.random.default_rng(seed))
+    model.train(steps)
+    return model
+
+
+def from_run(run, data: LoggedData, *, steps: int = 0, seed: int = 0) -> Fitted:
+    """The reward model of a training run (a run directory, or rlbr.load_run's TrainedRun), as
+    its latest checkpoint holds it, set on `data`'s steps and bags; `steps` more gradient steps
+    fit it further on them (none by default: r̂ is the run's model's). The run's method must set
+    Method.redistributes, and the data must have the run's observation and action sizes. The
+    method keeps the run's settings and bag protocol (rbt's windows: as long as the run's
+    longest bag, or the longest bag here where that is longer)."""
+    from rlbr.train.trained import TrainedRun, load_run
+
+    run = run if isinstance(run, TrainedRun) else load_run(run)
+    method = run.method
+    if not method.redistributes:
+        raise RlbrError(f"the run's method {method.name} learns no reward for logged steps; "
+                        f"rlbr.offline applies {', '.join(offline_methods())}, or a method of "
+                        "your own that sets Method.redistributes")
+    sizes, ours = (data.obs.shape[1], data.actions.shape[1]), (method.obs_dim, method.act_dim)
+    if sizes != ours:
+        raise RlbrError(f"data: observations and actions of sizes {sizes}, but the run "
+                        f"{run.directory} ({run.config.env}) has {ours}")
+    if steps < 0:
+        raise RlbrError(f"steps must be >= 0, got {steps}")
+    model = Fitted(method, data, np.random.default_rng(seed))
     model.train(steps)
     return model

@@ -207,6 +207,9 @@ class RBT(Uniform):
     def fit_bags(self, buffer, rng, steps):
         return self.fit(buffer, rng, steps)
 
+    def prepare(self, buffer):
+        self._fit_window(buffer)  # a window that holds the longest of these bags
+
     def _solve_readout(self, buffer: ReplayBuffer) -> None:
         c = self.rbt
         lo = buffer.oldest if c.readout_steps is None else buffer.settled - c.readout_steps
