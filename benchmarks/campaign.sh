@@ -2,11 +2,12 @@
 # Starts, or continues, the CPU-scale campaign in the background: one sweep chain per core,
 # niced, so that foreground work stays responsive; finished runs are committed every 5 minutes
 # (benchmarks/commit_runs.sh), and a rerun skips them.
-#   core 0: Table A (experiments/cpu-table-a.yaml, 96 runs); beside it the 12 sbx peer runs
+#   both cores first: the bag-reward sweeps (experiments/bag-reward.yaml, bag-reward-sum.yaml,
+#           bag-reward-max.yaml, 48 runs), each core taking the runs the other has not
+#           (a run's lock keeps a second sweep off it), core 0 from the sum references on;
+#   core 0: then Table A (experiments/cpu-table-a.yaml, 96 runs); beside it the 12 sbx peer runs
 #           (benchmarks/peer, its own venv; unfinished ones start over).
-#   core 1: the bag-reward sweeps (experiments/bag-reward.yaml, bag-reward-sum.yaml,
-#           bag-reward-max.yaml, 48 runs),
-#           then Table B (experiments/cpu-table-b.yaml, 48 runs), whose rbt runs on whole
+#   core 1: then Table B (experiments/cpu-table-b.yaml, 48 runs), whose rbt runs on whole
 #           1000-step episodes are the campaign's dearest.
 # Usage: bash benchmarks/campaign.sh [CODE]
 # CODE is a checkout whose rlbr runs the sweeps (default: this one). A frozen copy keeps edits
@@ -22,8 +23,10 @@ sweep() {  # core spec out
   echo "nice -n 10 taskset -c $1 rlbr sweep $code/experiments/$2 --out $3 --max-parallel 1"
 }
 cd "$code"
-nohup setsid bash -c "$(sweep 0 cpu-table-a.yaml "$results/cpu-tables/table-a")" \
-  > "$logs/core0.log" 2>&1 &
+nohup setsid bash -c "$(sweep 0 bag-reward-sum.yaml "$results/bag-reward"); \
+  $(sweep 0 bag-reward-max.yaml "$results/bag-reward"); \
+  $(sweep 0 bag-reward.yaml "$results/bag-reward"); \
+  $(sweep 0 cpu-table-a.yaml "$results/cpu-tables/table-a")" > "$logs/core0.log" 2>&1 &
 nohup setsid bash -c "$(sweep 1 bag-reward.yaml "$results/bag-reward"); \
   $(sweep 1 bag-reward-sum.yaml "$results/bag-reward"); \
   $(sweep 1 bag-reward-max.yaml "$results/bag-reward"); \
