@@ -74,7 +74,10 @@ def test_rlbr_eval_records_each_episode_and_never_overwrites(finished, tmp_path,
 
 def test_bad_input_gets_one_line_and_writes_nothing(finished, tmp_path, capsys, monkeypatch):
     assert main(["eval", str(tmp_path)]) == 2
-    assert "is not a run directory (it has no spec.json)" in _error_line(capsys)
+    assert _error_line(capsys).endswith("is not a run directory (it has no spec.json)")
+    above = finished.parents[2]  # <out>/<env>/<bags>: the run is below it
+    assert main(["eval", str(above)]) == 2
+    assert _error_line(capsys).endswith(f"(it has no spec.json); runs below it: {finished}")
     assert main(["eval", str(finished), "--episodes", "0"]) == 2
     assert "--episodes 0: expected at least 1" in _error_line(capsys)
     assert main(["eval", str(finished), "--seed", "-1"]) == 2

@@ -119,7 +119,11 @@ def load_run(directory: str | Path) -> TrainedRun:
     directory = Path(directory)
     spec_file = directory / "spec.json"
     if not spec_file.exists():
-        raise RlbrError(f"{directory} is not a run directory (it has no spec.json)")
+        below = sorted(p.parent for p in directory.glob("**/spec.json")
+                       if "checkpoint" not in p.parts) if directory.is_dir() else []
+        hint = f"; runs below it: {below[0]}" + (f" and {len(below) - 1} more" if len(below) > 1
+                                                  else "") if below else ""
+        raise RlbrError(f"{directory} is not a run directory (it has no spec.json){hint}")
     try:
         config = from_saved(json.loads(spec_file.read_text())["config"])
     except (OSError, ValueError, KeyError, TypeError) as e:
