@@ -225,6 +225,21 @@ def test_bad_env_ids_are_refused(env_id, problem):
     assert problem in str(err.value) and "\n" not in str(err.value)
 
 
+def test_actions_without_finite_bounds_are_refused():
+    class Unbounded(Toy):
+        action_space = gym.spaces.Box(np.array([-1.0, -np.inf]), np.array([1.0, 2.0]),
+                                      dtype=np.float32)
+
+    env_id = "rlbr-test/Unbounded-v0"
+    gym.register(env_id, entry_point=Unbounded)
+    try:
+        with pytest.raises(RlbrError) as err:
+            make_env(env_id)
+    finally:
+        del gym.registry[env_id]
+    assert "has actions without finite bounds" in str(err.value) and "\n" not in str(err.value)
+
+
 def test_bad_bag_spec_is_refused_before_the_env_is_built():
     with pytest.raises(RlbrError, match="unknown bag spec"):
         make_env("Foo-v0", bags="sometimes")

@@ -32,6 +32,12 @@ def _make_gym(env_id: str, render_mode: str | None) -> gym.Env:
         raise RlbrError(
             f"environment {env_id!r} has a {space} action space; rlbr needs continuous (Box) actions"
         )
+    if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+        env.close()
+        raise RlbrError(
+            f"environment {env_id!r} has actions without finite bounds ({space}); rlbr's agents "
+            "act in [-1, 1] rescaled to the Box's bounds: give its action space finite low and high"
+        )
     if np.any(space.low != -1.0) or np.any(space.high != 1.0):
         unit = np.ones(space.shape, space.dtype)  # in the space's dtype: no precision warning
         env = RescaleAction(env, -unit, unit)
