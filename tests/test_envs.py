@@ -207,6 +207,21 @@ def test_non_finite_reward_is_refused():
         env.step(env.action_space.sample())
 
 
+def test_non_finite_observation_is_refused():
+    class NanObs(Toy):
+        def step(self, action):
+            obs, *rest = super().step(action)
+            return (np.full(2, np.inf if self.t == 3 else 0.0, np.float32), *rest)
+
+    env = BaggedReward(NanObs(), "fixed:5")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    env.step(env.action_space.sample())
+    with pytest.raises(RlbrError, match="environment NanObs returned a non-finite observation "
+                                        "at episode step 2$"):
+        env.step(env.action_space.sample())
+
+
 @pytest.mark.parametrize(
     "env_id, problem",
     [

@@ -63,7 +63,15 @@ class BaggedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             self.bag_seed, self.episode = seed, 0
         self._cutter = BagCutter(self.bags, self.bag_seed, self.episode, self.bag_reward)
-        return self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._check_obs(obs, "reset")
+        return obs, info
+
+    def _check_obs(self, obs, when: str) -> None:
+        """A NaN or infinite observation would reach the networks and poison every later update
+        without a word: refuse it where the environment produced it."""
+        if not np.isfinite(obs).all():
+            raise RlbrError(f"environment {self._env_id} returned a non-finite observation {when}")
 
     def step(self, action):
         obs, step_reward, terminated, truncated, info = self.env.step(action)
@@ -74,6 +82,7 @@ class BaggedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise RlbrError(
                 f"environment {self._env_id} returned a non-finite reward {step_reward} at episode step {t}"
             )
+        self._check_obs(obs, f"at episode step {t}")
         closed = cutter.step(step_reward, terminated or truncated)
         reward = 0.0
         for bag in closed:
