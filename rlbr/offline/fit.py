@@ -155,7 +155,8 @@ def from_run(run, data: LoggedData, *, steps: int = 0, seed: int = 0) -> Fitted:
     fit it further on them (none by default: r̂ is the run's model's). The run's method must set
     Method.redistributes, and the data must have the run's observation and action sizes. The
     method keeps the run's settings and bag protocol (rbt's windows: as long as the run's
-    longest bag, or the longest bag here where that is longer)."""
+    longest bag, or the longest bag here where that is longer). A TrainedRun's method is the
+    one set on these data, not a copy: load the run again to apply it to other data afresh."""
     from rlbr.train.trained import TrainedRun, load_run
 
     run = run if isinstance(run, TrainedRun) else load_run(run)
