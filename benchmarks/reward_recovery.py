@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 import rlbr.offline as offline
-from rlbr.bags import BagReward, cut_episode, parse_bag_reward, parse_bags
+from rlbr.bags import BagReward, parse_bag_reward
 from rlbr.buffer import ReplayBuffer
 from rlbr.methods import METHODS
 from rlbr.methods.diagnostics import complete_episodes, recovery
@@ -52,23 +52,11 @@ def logged(source: ReplayBuffer, episodes: list[np.ndarray], bags: str,
            bag_reward: str = "sum") -> offline.LoggedData:
     """The episodes as logged data, cut into bags of `bags` from their step rewards (episode k
     of the list cut as the wrapper cuts the k-th episode of seed 0), each bag labelled with the
-    `bag_reward` aggregate of its step rewards."""
+    `bag_reward` aggregate of its step rewards (the data's `aggregate`, which a fit reads)."""
     rows = source.rows(np.concatenate(episodes))
     steps = (source.obs[rows], source.action[rows], source.next_obs[rows],
              source.terminated[rows], source.truncated[rows], source.step_reward[rows])
-    aggregate = parse_bag_reward(bag_reward)
-    if aggregate.kind == "sum":
-        return offline.logged_data(*steps, bags=bags, seed=0)
-    spec, rewards, starts, ends, labels, first = parse_bags(bags), steps[-1], [], [], [], 0
-    for k, episode in enumerate(episodes):
-        for bag in cut_episode(spec, rewards[first : first + len(episode)], 0, k, aggregate):
-            starts.append(first + bag.start)
-            ends.append(first + bag.end)
-            labels.append(bag.reward)
-        first += len(episode)
-    data = offline.logged_data(*steps, bag_start=np.array(starts), bag_end=np.array(ends),
-                               bag_reward=np.array(labels, np.float32))
-    return dataclasses.replace(data, bag_spec=spec.text)  # as cut by the protocol, not explicit
+    return offline.logged_data(*steps, bags=bags, seed=0, aggregate=bag_reward)
 
 
 def features(data: offline.LoggedData, terminated: bool = False) -> np.ndarray:

@@ -4,10 +4,13 @@ predicts there; it refuses runs and data it cannot apply to, with one line."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 import rlbr.offline as offline
+from rlbr.bags import parse_bag_reward
 from rlbr.cli import main
 from rlbr.errors import RlbrError
 from rlbr.train import checkpoint
@@ -96,5 +99,11 @@ def test_runs_and_data_it_cannot_apply_to_are_refused(runs, tmp_path, capsys):
     assert main([*args, str(tmp_path)]) == 2
     assert "is not a run directory" in _error_line(capsys)
     assert not out.exists()
+    own, _ = logged(runs["rbt"])
     with pytest.raises(RlbrError, match="steps must be >= 0"):
-        offline.from_run(runs["rbt"], logged(runs["rbt"])[0], steps=-1)
+        offline.from_run(runs["rbt"], own, steps=-1)
+    # Bags that report their mean, to a model trained on sums: it would read them as sums.
+    means = dataclasses.replace(own, aggregate=parse_bag_reward("mean"))
+    with pytest.raises(RlbrError, match="its bags report mean of their step rewards, the run's "
+                                        "bags reported sum"):
+        offline.from_run(runs["rbt"], means)

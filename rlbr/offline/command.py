@@ -1,9 +1,10 @@
 """`rlbr redistribute DATA --method NAME --out OUT`: fit a method on logged bags, write r̂.
 
 OUT is an .npz (`reward_hat` per step, `reward_std` where the method has one, `bag_sum_hat` per
-bag in the order the bags were given, and `bag_start`, `bag_end`, `bag_reward` of the bags fitted
-on) or `minari:NEW_NAME`, a new local Minari dataset: DATA's episodes with their rewards replaced
-by r̂. Data, OUT and the method are all checked before fitting, so bad input writes nothing.
+bag in the order the bags were given: the bag's aggregate of r̂ under --bag-reward, its sum by
+default; and `bag_start`, `bag_end`, `bag_reward` of the bags fitted on) or `minari:NEW_NAME`,
+a new local Minari dataset: DATA's episodes with their rewards replaced by r̂. Data, OUT and
+the method are all checked before fitting, so bad input writes nothing.
 """
 
 from __future__ import annotations
@@ -16,12 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from rlbr.bags import parse_bag_reward
 from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
 from rlbr.methods.diagnostics import pearson
 from rlbr.offline.data import MINARI, LoggedData, load
-from rlbr.offline.fit import (Prediction, check_offline, fit, from_run, offline_config,
-                              offline_methods)
+from rlbr.offline.fit import (Prediction, check_offline, exact_sum, fit, from_run,
+                              offline_config, offline_methods)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -36,6 +38,11 @@ def parser() -> argparse.ArgumentParser:
                         "stored Minari dataset (its rewards cut by --bags)")
     p.add_argument("--bags", metavar="SPEC", help="bag protocol cutting the step rewards "
                    "(as rlbr train --bags); leave out for explicit bags")
+    p.add_argument("--bag-reward", metavar="AGG",
+                   help="what a bag's reward is of its step rewards, as rlbr train "
+                        "--bag-reward: sum (default; with --from-run: the run's), mean, max, "
+                        "min or discounted:G; cut bags are labelled with it, explicit ones read "
+                        "as it")
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--method", metavar="NAME",
                        help=f"one of {', '.join(offline_methods())}, or MODULE:NAME for a "
@@ -147,8 +154,17 @@ def cmd_redistribute(args: list[str]) -> int:
             refuse_unread_section(opts.method, item.split(".", 1)[0], f"--set {item}")
             config = with_assignment(config, item)
         method = what = opts.method
+    if opts.bag_reward is None:
+        opts.bag_reward = "sum" if opts.from_run is None else run.method.bag_reward.text
+    aggregate = parse_bag_reward(opts.bag_reward)
+    if opts.from_run is None:
+        from rlbr.train.loop import check_bag_reward
+
+        check_bag_reward(aggregate.text, opts.method)
     check_out(opts.out)
-    data = load(opts.data, opts.bags, opts.seed)
+    data = load(opts.data, opts.bags, opts.seed, aggregate)
+    if opts.exact_sum and not aggregate.linear:
+        exact_sum(np.zeros(data.num_steps, np.float32), data)  # its refusal, before fitting
     start = time.perf_counter()
     if opts.from_run is not None:
         model = from_run(run, data, steps=opts.steps, seed=opts.seed)
@@ -163,7 +179,8 @@ def cmd_redistribute(args: list[str]) -> int:
         print(f"rlbr: Pearson r of r̂ with the true step rewards: "
               f"{pearson(prediction.reward_hat, data.rewards):.4f}")
     error = np.abs(prediction.bag_sum_hat - data.bag_reward).mean()
-    print(f"rlbr: mean |bag sum of r̂ - bag reward|: {error:.4g}")
+    of = "sum" if aggregate.kind == "sum" else aggregate.text
+    print(f"rlbr: mean |bag {of} of r̂ - bag reward|: {error:.4g}")
     if opts.out.startswith(MINARI):
         write_minari(opts.out[len(MINARI):], data, prediction.reward_hat, method)
     else:

@@ -6,6 +6,8 @@ indices, reward). Episodes end where terminated or truncated is set; the last st
 always ends one (a log may stop mid-episode). Bags come either from the data itself (explicit
 `bag_start`, `bag_end`, `bag_reward`, overlaps and gaps allowed) or are cut from the step
 rewards by a bag protocol (rlbr.bags), episode by episode, as the bagged-reward wrapper cuts them.
+What a bag's reward is of its step rewards is `aggregate` (`--bag-reward`: the sum by default, or
+mean, max, min, discounted:G): cut bags are labelled with it, explicit ones are read as it.
 
 Everything is checked when the data is made: any problem is one RlbrError line, raised before a
 model is fitted or a file written.
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rlbr.bags import cut_episode, parse_bags
+from rlbr.bags import SUM, BagReward, cut_episode, parse_bag_reward, parse_bags
 from rlbr.buffer import BagTable, ReplayBuffer
 from rlbr.errors import RlbrError
 
@@ -48,6 +50,7 @@ class LoggedData:
     bag_order: np.ndarray  # (m,) int64: input position of each stored bag
     source: str = ""
     bag_spec: str | None = None  # the protocol that cut the bags; None: explicit bags
+    aggregate: BagReward = SUM  # what each bag_reward is of its steps' rewards (--bag-reward)
 
     @property
     def num_steps(self) -> int:
@@ -129,9 +132,12 @@ def _features(name: str, array: np.ndarray) -> np.ndarray:
 
 def logged_data(obs, actions, next_obs, terminated, truncated, rewards=None, *, bags=None,
                 seed: int = 0, bag_start=None, bag_end=None, bag_reward=None,
-                source: str = "") -> LoggedData:
+                source: str = "", aggregate: str | BagReward = SUM) -> LoggedData:
     """Validated LoggedData from arrays: explicit bags (bag_start, bag_end inclusive, bag_reward)
-    or bags cut from `rewards` by the protocol `bags` (a spec string, seeded by `seed`)."""
+    or bags cut from `rewards` by the protocol `bags` (a spec string, seeded by `seed`).
+    `aggregate` (a --bag-reward) is what a bag's reward is of its step rewards: cut bags are
+    labelled with it, explicit bag_reward values are taken to be it."""
+    aggregate = parse_bag_reward(aggregate)
     obs = _features("obs", _steps("obs", obs, None))
     n = len(obs)
     if n == 0:
@@ -153,7 +159,7 @@ def logged_data(obs, actions, next_obs, terminated, truncated, rewards=None, *, 
                         f"{', '.join(missing)}")
     data = LoggedData(obs, actions, next_obs, terminated, truncated, rewards,
                       *(np.zeros(0, t) for t in (np.int64, np.int64, np.float32, np.int64)),
-                      source=source)
+                      source=source, aggregate=aggregate)
     if all(given):
         if bags is not None:
             raise RlbrError("data has explicit bags (bag_start, bag_end, bag_reward): "
@@ -167,7 +173,7 @@ def logged_data(obs, actions, next_obs, terminated, truncated, rewards=None, *, 
     spec = parse_bags(bags) if isinstance(bags, str) else bags
     starts, ends, sums = [], [], []
     for k, steps in enumerate(data.episodes()):
-        for bag in cut_episode(spec, rewards[steps], seed, k):
+        for bag in cut_episode(spec, rewards[steps], seed, k, aggregate):
             starts.append(steps[0] + bag.start)
             ends.append(steps[0] + bag.end)
             sums.append(bag.reward)
@@ -218,7 +224,8 @@ def _with_bags(data: LoggedData, start, end, reward) -> LoggedData:
                                bag_order=order)
 
 
-def load_npz(path: str | os.PathLike, bags: str | None = None, seed: int = 0) -> LoggedData:
+def load_npz(path: str | os.PathLike, bags: str | None = None, seed: int = 0,
+             aggregate: str | BagReward = SUM) -> LoggedData:
     """LoggedData from an .npz with STEP_ARRAYS and `rewards` and/or BAG_ARRAYS."""
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -232,7 +239,8 @@ def load_npz(path: str | os.PathLike, bags: str | None = None, seed: int = 0) ->
         raise RlbrError(f"data: {path} lacks {', '.join(missing)} (needs {', '.join(STEP_ARRAYS)}"
                         f", and rewards or {', '.join(BAG_ARRAYS)})")
     return logged_data(*(arrays[k] for k in STEP_ARRAYS), arrays.get("rewards"), bags=bags,
-                       seed=seed, **{k: arrays.get(k) for k in BAG_ARRAYS}, source=str(path))
+                       seed=seed, **{k: arrays.get(k) for k in BAG_ARRAYS}, source=str(path),
+                       aggregate=aggregate)
 
 
 def minari_dataset(name: str):
@@ -247,7 +255,8 @@ def minari_dataset(name: str):
                         f"datasets only: `minari download {name}` fetches a remote one") from None
 
 
-def load_minari(name: str, bags: str | None, seed: int = 0) -> LoggedData:
+def load_minari(name: str, bags: str | None, seed: int = 0,
+                aggregate: str | BagReward = SUM) -> LoggedData:
     """LoggedData from a local Minari dataset with flat Box observations and actions; its
     rewards are the true step rewards, cut into bags by `bags`."""
     dataset = minari_dataset(name)
@@ -274,12 +283,14 @@ def load_minari(name: str, bags: str | None, seed: int = 0) -> LoggedData:
                                                                        "actions") else p
                                  for p in v]) for k, v in parts.items()}
     return logged_data(*(arrays[k] for k in STEP_ARRAYS), arrays["rewards"], bags=bags,
-                       seed=seed, source=MINARI + name)
+                       seed=seed, source=MINARI + name, aggregate=aggregate)
 
 
-def load(data: str | os.PathLike, bags: str | None = None, seed: int = 0) -> LoggedData:
-    """DATA as the command line names it: a path to an .npz, or `minari:NAME`."""
+def load(data: str | os.PathLike, bags: str | None = None, seed: int = 0,
+         aggregate: str | BagReward = SUM) -> LoggedData:
+    """DATA as the command line names it: a path to an .npz, or `minari:NAME`; `aggregate` is
+    its bags' --bag-reward."""
     text = str(data)
     if text.startswith(MINARI):
-        return load_minari(text[len(MINARI):], bags, seed)
-    return load_npz(Path(text), bags, seed)
+        return load_minari(text[len(MINARI):], bags, seed, aggregate)
+    return load_npz(Path(text), bags, seed, aggregate)

@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
+from rlbr.buffer import ranges
 from rlbr.errors import RlbrError
 from rlbr.methods import METHODS, Method, get_method
 from rlbr.offline.data import LoggedData
@@ -42,8 +43,9 @@ def check_offline(method: str) -> type[Method]:
 
 
 class Prediction(NamedTuple):
-    """r̂ per step, its std per step (None where the method has none), and Σ_B r̂ per bag (in
-    the data's stored bag order; LoggedData.in_input_order gives the input order)."""
+    """r̂ per step, its std per step (None where the method has none), and each bag's aggregate
+    of r̂ (Σ_B r̂ under the default --bag-reward sum; in the data's stored bag order:
+    LoggedData.in_input_order gives the input order)."""
 
     reward_hat: np.ndarray
     reward_std: np.ndarray | None
@@ -51,23 +53,38 @@ class Prediction(NamedTuple):
 
 
 def bag_sums(values: np.ndarray, data: LoggedData) -> np.ndarray:
-    """Σ over each bag's steps of a per-step array."""
-    cumsum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
-    return cumsum[data.bag_end + 1] - cumsum[data.bag_start]
+    """Each bag's aggregate (data.aggregate, the --bag-reward) of a per-step array: Σ_B under
+    the default sum."""
+    agg = data.aggregate
+    if agg.kind == "sum":
+        cumsum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
+        return cumsum[data.bag_end + 1] - cumsum[data.bag_start]
+    lengths = data.bag_end - data.bag_start + 1
+    steps, bag = ranges(data.bag_start, lengths)
+    first = np.cumsum(lengths) - lengths
+    picked = np.asarray(values, np.float64)[steps]
+    if not agg.linear:
+        return (np.maximum if agg.kind == "max" else np.minimum).reduceat(picked, first)
+    weighted = np.add.reduceat(agg.weights(0, steps - data.bag_start[bag]) * picked, first)
+    return weighted / agg.label_scale(lengths)
 
 
 def exact_sum(reward_hat: np.ndarray, data: LoggedData) -> np.ndarray:
     """r̂ changed as little as possible (least squares, the minimum-norm correction) so that
-    every bag's r̂ sums to its reward: r̂ + Aᵀ(AAᵀ)⁻¹(R − Ar̂), A the bag-by-step 0/1 matrix.
-    Without overlaps this shifts each bag's steps by (R(B) − Σ_B r̂)/|B|; with overlaps it is
-    the orthogonal projection onto all the bag constraints at once, a step in two bags moving
-    for both; steps in no bag keep r̂. AAᵀ is invertible, as no two bags share a start."""
+    every bag's aggregate of r̂ is its reward: r̂ + Aᵀ(AAᵀ)⁻¹(R − Ar̂), A the bag-by-step
+    matrix of the aggregate's weights (0/1 for sums, 1/|B| for means, G^(t−b) for discounted
+    sums; max and min are no weighted sums, and are refused). For sums without overlaps this
+    shifts each bag's steps by (R(B) − Σ_B r̂)/|B|; with overlaps it is the orthogonal
+    projection onto all the bag constraints at once, a step in two bags moving for both; steps
+    in no bag keep r̂. AAᵀ is invertible, as no two bags share a start."""
+    agg = data.aggregate
+    if not agg.linear:
+        raise RlbrError(f"--exact-sum: bag reward {agg.text} is not a weighted sum of step "
+                        "rewards (sum, mean, discounted:G), so no projection makes r̂ match it")
     lengths = data.bag_end - data.bag_start + 1
-    rows = np.repeat(np.arange(len(lengths)), lengths)
-    cols = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    cols += np.repeat(data.bag_start, lengths)
-    a = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)),
-                                shape=(len(lengths), data.num_steps))
+    cols, rows = ranges(data.bag_start, lengths)
+    weights = agg.weights(0, cols - data.bag_start[rows]) / agg.label_scale(lengths)[rows]
+    a = scipy.sparse.csr_matrix((weights, (rows, cols)), shape=(len(lengths), data.num_steps))
     residual = data.bag_reward.astype(np.float64) - a @ reward_hat.astype(np.float64)
     multipliers = scipy.sparse.linalg.spsolve((a @ a.T).tocsc(), residual)
     return (reward_hat + a.T @ np.atleast_1d(multipliers)).astype(np.float32)
@@ -133,16 +150,20 @@ def fit(method: str, data: LoggedData, *, steps: int = 1000, seed: int = 0,
         config=None) -> Fitted:
     """Fit the redistribution method named `method` on `data`'s bags for `steps` gradient steps
     (none for methods that learn nothing). `config` is a TrainConfig whose section for the
-    method is used (default: `offline_config()`); its `method`, `seed` and `bags` are set
-    here (`bags` to `traj` when the bags are explicit, so that rbt's window grows to the longest
-    bag as with whole-episode bags)."""
+    method is used (default: `offline_config()`); its `method`, `seed`, `bags` and
+    `bag_reward` are set here (`bags` to `traj` when the bags are explicit, so that rbt's window
+    grows to the longest bag as with whole-episode bags; `bag_reward` to the data's aggregate,
+    which a method that cannot read it refuses)."""
     check_offline(method)
     if steps < 0:
         raise RlbrError(f"steps must be >= 0, got {steps}")
     from rlbr.train.config import build_method
+    from rlbr.train.loop import check_bag_reward
 
+    check_bag_reward(data.aggregate.text, method)  # the method must read what the bags report
     config = offline_config() if config is None else config
-    config = dataclasses.replace(config, method=method, seed=seed, bags=data.bag_spec or "traj")
+    config = dataclasses.replace(config, method=method, seed=seed, bags=data.bag_spec or "traj",
+                                 bag_reward=data.aggregate.text)
     model = Fitted(build_method(config, data.obs.shape[1], data.actions.shape[1]), data,
                    np.random.default_rng(seed))
     model.train(steps)
@@ -171,6 +192,10 @@ def from_run(run, data: LoggedData, *, steps: int = 0, seed: int = 0) -> Fitted:
                         f"{run.directory} ({run.config.env}) has {ours}")
     if steps < 0:
         raise RlbrError(f"steps must be >= 0, got {steps}")
+    if data.aggregate != method.bag_reward:
+        raise RlbrError(f"data: its bags report {data.aggregate.text} of their step rewards, "
+                        f"the run's bags reported {method.bag_reward.text}; the run's model reads "
+                        "bags as it was trained on them (give the data the run's --bag-reward)")
     model = Fitted(method, data, np.random.default_rng(seed))
     model.train(steps)
     return model
