@@ -12,7 +12,7 @@ import pytest
 import rlbr
 from rlbr.cli import main
 from rlbr.errors import RlbrError
-from rlbr.train.loop import train
+from rlbr.train import train  # the package-level export, as the README uses it
 from rlbr.train.rundir import read_csv
 
 from test_train import _error_line, run_dir, tiny
