@@ -242,8 +242,8 @@ def test_bad_env_ids_are_refused(env_id, problem):
 
 def test_actions_without_finite_bounds_are_refused():
     class Unbounded(Toy):
-        action_space = gym.spaces.Box(np.array([-1.0, -np.inf]), np.array([1.0, 2.0]),
-                                      dtype=np.float32)
+        action_space = gym.spaces.Box(np.array([-1.0, -np.inf], np.float32),
+                                      np.array([1.0, 2.0], np.float32))
 
     env_id = "rlbr-test/Unbounded-v0"
     gym.register(env_id, entry_point=Unbounded)
