@@ -282,6 +282,15 @@ def test_refused_methods_and_outputs(tmp_path, capsys, minari_log):
     assert rc == 2 and "no local Minari dataset 'rlbr-test/absent-v0'" in err, err
     assert "download=True" not in err and "rlbr reads local datasets only" in err
     assert not (tmp_path / "o.npz").exists()
+    # An existing OUT is kept, unless --overwrite says to replace it.
+    (tmp_path / "o.npz").write_bytes(b"an earlier result")
+    rc, _, err = redistribute([*log, "--method", "uniform", "--out", str(tmp_path / "o.npz")],
+                              capsys)
+    assert rc == 2 and "exists; pass --overwrite to replace it" in err and err.count("\n") == 1
+    assert (tmp_path / "o.npz").read_bytes() == b"an earlier result"
+    rc, _, _ = redistribute([*log, "--method", "uniform", "--out", str(tmp_path / "o.npz"),
+                             "--overwrite"], capsys)
+    assert rc == 0 and "reward_hat" in np.load(tmp_path / "o.npz")
     with pytest.raises(RlbrError, match="leave out --bags"):
         offline.logged_data(**with_explicit_bags(arrays()), bags="fixed:10")
 

@@ -54,6 +54,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="OUT",
                    help="an .npz (reward_hat, reward_std where the method has one, bag_sum_hat)"
                         " or minari:NEW_NAME (a new local dataset with the rewards replaced)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing OUT .npz (by default it is refused, and kept)")
     p.add_argument("--steps", type=int, help="gradient steps (default 1000; 0 with --from-run)")
     p.add_argument("--seed", type=int, default=0, help="model, sampling and bag-cutting seed")
     p.add_argument("--exact-sum", action="store_true",
@@ -65,8 +67,9 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def check_out(out: str) -> None:
-    """Refuse an OUT that could not be written, before anything is fitted."""
+def check_out(out: str, overwrite: bool = False) -> None:
+    """Refuse an OUT that could not be written, or that exists (unless `overwrite`: an .npz
+    only; a Minari dataset is never replaced), before anything is fitted."""
     if out.startswith(MINARI):
         from minari.dataset.minari_dataset import parse_dataset_id
         from minari.storage.local import list_local_datasets
@@ -84,6 +87,8 @@ def check_out(out: str) -> None:
         raise RlbrError(f"--out {out!r}: expected a path ending in .npz or minari:NEW_NAME")
     if not path.parent.is_dir():
         raise RlbrError(f"--out {out!r}: no directory {path.parent}")
+    if path.exists() and not overwrite:
+        raise RlbrError(f"--out {out!r} exists; pass --overwrite to replace it, or choose another")
 
 
 def write_npz(out: Path, data: LoggedData, prediction: Prediction) -> None:
@@ -161,7 +166,7 @@ def cmd_redistribute(args: list[str]) -> int:
         from rlbr.train.loop import check_bag_reward
 
         check_bag_reward(aggregate.text, opts.method)
-    check_out(opts.out)
+    check_out(opts.out, opts.overwrite)
     data = load(opts.data, opts.bags, opts.seed, aggregate)
     if opts.exact_sum and not aggregate.linear:
         exact_sum(np.zeros(data.num_steps, np.float32), data)  # its refusal, before fitting
