@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from rlbr.envs import make_env
@@ -119,10 +120,11 @@ def load_run(directory: str | Path) -> TrainedRun:
     directory = Path(directory)
     spec_file = directory / "spec.json"
     if not spec_file.exists():
-        below = sorted(p.parent for p in directory.glob("**/spec.json")
-                       if "checkpoint" not in p.parts) if directory.is_dir() else []
-        hint = f"; runs below it: {below[0]}" + (f" and {len(below) - 1} more" if len(below) > 1
-                                                  else "") if below else ""
+        below = sorted(p.parent for p in directory.glob("**/spec.json"))  # [] if no folder
+        hint = ""
+        if below:
+            hint = f"; runs below it: {below[0]}"
+            hint += f" and {len(below) - 1} more" if len(below) > 1 else ""
         raise RlbrError(f"{directory} is not a run directory (it has no spec.json){hint}")
     try:
         config = from_saved(json.loads(spec_file.read_text())["config"])
@@ -134,8 +136,6 @@ def load_run(directory: str | Path) -> TrainedRun:
     act_dim = int(np.prod(env.action_space.shape))
     env.close()
     method = build_method(config, obs_dim, act_dim)
-    import jax
-
     template = method.create_agent(jax.random.PRNGKey(config.seed))
     where = f"checkpoint of {directory}"
     try:
