@@ -22,7 +22,7 @@ from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
 from rlbr.methods.diagnostics import pearson
 from rlbr.offline.data import MINARI, LoggedData, load
-from rlbr.offline.fit import (Prediction, check_offline, exact_sum, fit, from_run,
+from rlbr.offline.fit import (Prediction, check_exact, check_offline, fit, from_run,
                               offline_config, offline_methods)
 
 
@@ -166,10 +166,10 @@ def cmd_redistribute(args: list[str]) -> int:
         from rlbr.train.loop import check_bag_reward
 
         check_bag_reward(aggregate.text, opts.method)
+    if opts.exact_sum:
+        check_exact(aggregate)
     check_out(opts.out, opts.overwrite)
     data = load(opts.data, opts.bags, opts.seed, aggregate)
-    if opts.exact_sum and not aggregate.linear:
-        exact_sum(np.zeros(data.num_steps, np.float32), data)  # its refusal, before fitting
     start = time.perf_counter()
     if opts.from_run is not None:
         model = from_run(run, data, steps=opts.steps, seed=opts.seed)

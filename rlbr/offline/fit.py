@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
+from rlbr.bags import BagReward
 from rlbr.buffer import ranges
 from rlbr.errors import RlbrError
 from rlbr.methods import METHODS, Method, get_method
@@ -69,6 +70,13 @@ def bag_sums(values: np.ndarray, data: LoggedData) -> np.ndarray:
     return weighted / agg.label_scale(lengths)
 
 
+def check_exact(aggregate: BagReward) -> None:
+    """Refuse the exact projection for a bag reward that is no weighted sum of step rewards."""
+    if not aggregate.linear:
+        raise RlbrError(f"--exact-sum: bag reward {aggregate.text} is not a weighted sum of step "
+                        "rewards (sum, mean, discounted:G), so no projection makes r̂ match it")
+
+
 def exact_sum(reward_hat: np.ndarray, data: LoggedData) -> np.ndarray:
     """r̂ changed as little as possible (least squares, the minimum-norm correction) so that
     every bag's aggregate of r̂ is its reward: r̂ + Aᵀ(AAᵀ)⁻¹(R − Ar̂), A the bag-by-step
@@ -78,9 +86,7 @@ def exact_sum(reward_hat: np.ndarray, data: LoggedData) -> np.ndarray:
     projection onto all the bag constraints at once, a step in two bags moving for both; steps
     in no bag keep r̂. AAᵀ is invertible, as no two bags share a start."""
     agg = data.aggregate
-    if not agg.linear:
-        raise RlbrError(f"--exact-sum: bag reward {agg.text} is not a weighted sum of step "
-                        "rewards (sum, mean, discounted:G), so no projection makes r̂ match it")
+    check_exact(agg)
     lengths = data.bag_end - data.bag_start + 1
     cols, rows = ranges(data.bag_start, lengths)
     weights = agg.weights(0, cols - data.bag_start[rows]) / agg.label_scale(lengths)[rows]
