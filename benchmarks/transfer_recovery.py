@@ -7,7 +7,10 @@ is one method's behaviour (5000 random steps, then its own learning policy), re-
 the runs' protocol from the hidden step rewards (benchmarks/reward_recovery.py's `logged`). Score:
 Pearson r of r̂ with the hidden step reward over all those steps, beside uniform's R(B)/|B| on the
 same bags. A model scored on its own run's buffer is scored on the steps it was trained on (the
-diagonal); every other buffer is behaviour it never saw.
+diagonal); every other buffer is behaviour it never saw. With `--further N`, on the buffers named
+by `--further-buffers`, each model is also fitted N more gradient steps on those bags
+(`from_run(..., steps=N)`, `rlbr redistribute --from-run --steps N`), beside a new model of the
+same method fitted N steps from scratch (rlbr.offline.fit), scored on the same steps.
 
     python benchmarks/transfer_recovery.py benchmarks/results/cpu-tables/table-a \
         --env HalfCheetah-v5 Walker2d-v5 --models rbt rrd --out results.json
@@ -55,9 +58,12 @@ def main() -> None:
     p.add_argument("--models", nargs="+", default=["rbt", "rrd"],
                    help="methods whose learned r̂ is applied (default rbt rrd)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--further", type=int, default=0, metavar="N",
+                   help="also fit each model N more steps on --further-buffers, and a new one N")
+    p.add_argument("--further-buffers", nargs="*", default=[], metavar="METHOD")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
-    results = {"git_sha": git_sha(), "machine": platform.node(),
+    results = {"git_sha": git_sha(), "further": a.further, "machine": platform.node(),
                "cpu": platform.processor() or platform.machine(), "jax": jax.__version__,
                "bags": a.bags, "seed": a.seed, "envs": {}}
     for env in a.env:
@@ -74,6 +80,11 @@ def main() -> None:
                 r_hat = offline.from_run(trained, data).predict().reward_hat
                 row[model] = pearson(r_hat, data.rewards)
                 row[f"{model}_s"] = time.perf_counter() - start
+                if a.further and name in a.further_buffers:
+                    tuned = offline.from_run(trained, data, steps=a.further, seed=a.seed)
+                    row[f"{model}_further"] = pearson(tuned.predict().reward_hat, data.rewards)
+                    new = offline.fit(model, data, steps=a.further, seed=a.seed)
+                    row[f"{model}_new"] = pearson(new.predict().reward_hat, data.rewards)
             table[name] = row
             print(env, name, {k: round(v, 4) if isinstance(v, float) else v
                               for k, v in row.items()}, flush=True)
