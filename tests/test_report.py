@@ -143,6 +143,33 @@ def test_a_row_being_written_is_not_read_as_a_result(tmp_path):
     assert record.curve[0].tolist() == [500, 1000] and record.curve[1][-1] == -150.0
 
 
+def test_the_table_says_which_commits_its_runs_were_made_at(tmp_path):
+    """A campaign's runs come from several commits: the table counts the finished ones per
+    commit, an extended run at each of its commits; unfinished runs are not counted."""
+    root = tmp_path / "runs"
+    shas = {0: "a" * 40, 1: "a" * 40, 2: "b" * 40 + "-dirty", 3: None}
+    for seed, sha in shas.items():
+        directory = make_run(root, "Hopper-v5", "narrow", "rbt", seed, 5.0 + seed)
+        spec = json.loads((directory / "spec.json").read_text())
+        if sha:
+            spec["git_sha"] = sha
+        if seed == 1:
+            spec["extended"] = [{"steps": [500, 1000], "git_sha": "c" * 40}]
+        (directory / "spec.json").write_text(json.dumps(spec))
+    make_run(root, "Hopper-v5", "narrow", "sac", 0, None, status="unfinished")
+    text = to_markdown(make_table(gather(root)))
+    assert ("Code: the finished runs were made at 4 commits (spec.json's git_sha; an extended "
+            "run counts at each of its commits): aaaaaaa (2), bbbbbbb-dirty (1), ccccccc (1), "
+            "unknown (1).") in text
+    one = tmp_path / "one"
+    make_run(one, "Hopper-v5", "narrow", "rbt", 0, 5.0)
+    assert "Code: the finished runs record no git SHA" in to_markdown(make_table(gather(one)))
+    spec = json.loads((one / "Hopper-v5/narrow/rbt/seed0/spec.json").read_text())
+    (one / "Hopper-v5/narrow/rbt/seed0/spec.json").write_text(json.dumps({**spec,
+                                                                          "git_sha": "d" * 40}))
+    assert "Code: every finished run was made at ddddddd" in to_markdown(make_table(gather(one)))
+
+
 def test_many_runs_never_started_are_counted_per_column(tmp_path):
     """A campaign that has only begun: its runs never started are counted, not listed."""
     root = tmp_path / "runs"

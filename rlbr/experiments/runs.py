@@ -62,6 +62,8 @@ class RunRecord:
     """The sweep output it belongs to: `<out>` relative to DIR ('' for DIR itself)."""
     random_return: float | None = None
     """A random policy's return on its task, where the run's summary.json records one."""
+    code: tuple[str, ...] = ()
+    """The git SHAs the run was made at (spec.json's git_sha, then those of its extensions)."""
 
     @property
     def row(self) -> tuple[str, str]:
@@ -87,7 +89,11 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def read_run(directory: Path, config: dict) -> RunRecord:
+def read_run(directory: Path, spec: dict) -> RunRecord:
+    """The record of a run directory whose spec.json holds `spec`."""
+    config = spec["config"]
+    code = tuple(sha for sha in [spec.get("git_sha"),
+                                 *(e.get("git_sha") for e in spec.get("extended", []))] if sha)
     summary = _read_json(directory / "summary.json") or {}
     status = {"finished": "finished", "failed": "failed"}.get(summary.get("status"), "unfinished")
     curve = None
@@ -105,7 +111,8 @@ def read_run(directory: Path, config: dict) -> RunRecord:
         status = "unfinished"  # a summary without evaluations is not a result
     random_return = summary.get("random_return")
     return RunRecord(directory, config, status, curve, summary.get("error") or "",
-                     random_return=None if random_return is None else float(random_return))
+                     random_return=None if random_return is None else float(random_return),
+                     code=code)
 
 
 def find_files(root: Path, pattern: str) -> list[Path]:
@@ -150,7 +157,7 @@ def gather(root: Path) -> list[RunRecord]:
             directory = path.resolve()
             spec = _read_json(directory / "spec.json")
             if directory not in records:
-                records[directory] = (read_run(directory, spec["config"]) if spec
+                records[directory] = (read_run(directory, spec) if spec
                                       else RunRecord(directory, entry["config"], "missing"))
                 records[directory].group = _group(root, path, sweeps,
                                                     records[directory].config)
@@ -158,7 +165,7 @@ def gather(root: Path) -> list[RunRecord]:
         directory = spec_file.parent.resolve()
         spec = _read_json(spec_file)
         if directory not in records and spec and "config" in spec:
-            records[directory] = read_run(directory, spec["config"])
+            records[directory] = read_run(directory, spec)
             records[directory].group = _group(root, spec_file.parent, sweeps,
                                                     spec["config"])
     if not records:

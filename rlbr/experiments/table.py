@@ -171,7 +171,29 @@ def notes(table: Table) -> list[str]:
     if any(c.reference for c in table.cells.values()):
         lines.append("sbx SAC (dense): SAC of the sbx library trained on the dense reward "
                      "(benchmarks/peer), a reference from outside rlbr, not in the bold test.")
-    return lines
+    code = code_line(table.records)
+    return lines + ([code] if code else [])
+
+
+def code_line(records: list[RunRecord]) -> str:
+    """Which commits the finished runs were made at (spec.json's git_sha), most runs first: a
+    table gathered over weeks of a campaign mixes code versions, and a reader should see it."""
+    counts: dict[str, int] = {}
+    for record in records:
+        if record.status == "finished" and not record.peer:
+            for sha in dict.fromkeys(record.code) or ("unknown",):
+                short = sha[:7] + ("-dirty" if sha.endswith("-dirty") else "")
+                counts[short] = counts.get(short, 0) + 1
+    if not counts:
+        return ""
+    if list(counts) == ["unknown"]:
+        return "Code: the finished runs record no git SHA (spec.json's git_sha)."
+    if len(counts) == 1:
+        return f"Code: every finished run was made at {next(iter(counts))} (spec.json's git_sha)."
+    ranked = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+    return (f"Code: the finished runs were made at {len(counts)} commits (spec.json's git_sha; "
+            "an extended run counts at each of its commits): "
+            + ", ".join(f"{sha} ({n})" for sha, n in ranked) + ".")
 
 
 def cell_text(cell: Cell | None, bold: tuple[str, str] = ("", "")) -> str:
