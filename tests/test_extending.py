@@ -57,6 +57,12 @@ def test_an_own_env_and_method_train_through_rlbr_train(tmp_path, from_examples,
     assert saved["method_settings"] == ["share=0.25"]
     assert main(["train", *flags, "--resume", "--method-settings", "share=0.5"]) == 2
     assert "--method-settings share=0.5 differs from the run's share=0.25" in _error_line(capsys)
+    # rlbr eval rebuilds the env and the method of your own, with the run's settings, and scores
+    # the policy as the run's evaluation did.
+    assert main(["eval", str(directory)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert "last_half:last-half on line_env:Line-v0, fixed:10" in printed[0]
+    assert printed[2].startswith(f"return {float(rows[0]['return_mean']):.2f} ")
 
 
 @pytest.mark.parametrize(("method", "settings", "message"), [
