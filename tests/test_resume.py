@@ -89,13 +89,19 @@ def test_killed_runs_resume_to_the_logs_of_an_uninterrupted_run(tmp_path, capsys
             assert procs[name].poll() is None, (name, procs[name].communicate())
             if ready(name):
                 if name == "killed":  # frozen (its lock held) while a second process tries it
-                    procs[name].send_signal(signal.SIGSTOP)
+                    # The try takes seconds: the runs still to be signalled are frozen too, so
+                    # that none runs on past the point it is to be signalled at (or to its end).
+                    frozen = [n for n in sorted(pending) if n != name]
+                    for n in [name, *frozen]:
+                        procs[n].send_signal(signal.SIGSTOP)
                     before = {p.name: p.read_bytes() for p in dirs[name].iterdir() if p.is_file()}
                     again = ["train", "--out", str(tmp_path / name), "--resume", *cuts[name][1]]
                     assert main(again) == 2
                     assert "is in use by another process" in _error_line(capsys)
                     after = {p.name: p.read_bytes() for p in dirs[name].iterdir() if p.is_file()}
                     assert after == before  # nothing written, nothing removed
+                    for n in frozen:
+                        procs[n].send_signal(signal.SIGCONT)
                 procs[name].send_signal(cuts[name][0])
                 pending.discard(name)
         assert time.time() < deadline, f"never ready: {sorted(pending)}"
