@@ -281,19 +281,9 @@ class Trainer:
         """Continue from `state` (as state_dict gives it) and `buffer`; on a mismatch with this
         run it raises RlbrError, and nothing of the trainer has changed."""
         where = f"checkpoint {self.dir / 'checkpoint'}"
-        try:
-            agent = restore_pytree(self.agent, state["agent"])
-        except (KeyError, ValueError, TypeError) as e:
-            raise RlbrError(f"{where}: agent state does not match this run's agent ({e})") from None
         if (buffer.obs_dim, buffer.act_dim) != (self.buffer.obs_dim, self.buffer.act_dim):
             raise RlbrError(f"{where}: buffer shapes do not match this run's environment")
-        try:
-            self.method.load_state_dict(state["method"])
-        except (KeyError, ValueError, TypeError) as e:
-            raise RlbrError(f"{where}: reward model state does not match this run's "
-                            f"{self.method.name} ({e})") from None
-        if "bag_rates" in state:  # absent from checkpoints written before --reward-norm existed
-            self.method.bag_rates.load_state_dict(state["bag_rates"])
+        agent = restore_models(self.agent, self.method, state, where)
         loop = state["loop"]
         self.agent = agent
         self.buffer, self.mirror = buffer, DeviceMirror(buffer)
@@ -317,6 +307,25 @@ class Trainer:
             data = io.BytesIO()
             np.savez(data, env_step=self.step, **redistribution)
             write_atomic(self.dir / "redistribution.npz", data.getvalue())
+
+
+def restore_models(template, method, state: dict, where: str):
+    """The agent of a checkpoint's `state` (as Trainer.state_dict gives it), restored into the
+    shape of `template`, with the method's state (its reward model, its bag rates) loaded into
+    `method`; RlbrError naming `where` on a mismatch, raised before `method` is touched when the
+    agent does not match. For a resumed run and for a run loaded for use (rlbr.load_run)."""
+    try:
+        agent = restore_pytree(template, state["agent"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise RlbrError(f"{where}: agent state does not match this run's agent ({e})") from None
+    try:
+        method.load_state_dict(state["method"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise RlbrError(f"{where}: reward model state does not match this run's "
+                        f"{method.name} ({e})") from None
+    if "bag_rates" in state:  # absent from checkpoints written before --reward-norm existed
+        method.bag_rates.load_state_dict(state["bag_rates"])
+    return agent
 
 
 def evaluate(method, agent, envs, seed: int) -> np.ndarray:

@@ -22,10 +22,9 @@ import numpy as np
 from rlbr.envs import make_env
 from rlbr.errors import RlbrError
 from rlbr.methods import Method
-from rlbr.pytrees import restore_pytree
 from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig, build_method, from_saved
-from rlbr.train.loop import evaluate, evaluation_envs
+from rlbr.train.loop import evaluate, evaluation_envs, restore_models
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,34 +129,22 @@ def load_run(directory: str | Path) -> TrainedRun:
         config = from_saved(json.loads(spec_file.read_text())["config"])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RlbrError(f"{spec_file} is unreadable as a run's config ({e})") from None
-    meta, state = _checkpoint_state(directory)
+    if not checkpoint.exists(directory):
+        raise RlbrError(f"{directory} holds no checkpoint to load the policy from (a run killed "
+                        "before its first one, or results kept without it)")
+    try:
+        meta, state = checkpoint.load_state(directory)
+    except RlbrError:  # a run still training replaced its checkpoint as it was read: read it again
+        meta, state = checkpoint.load_state(directory)
     env = make_env(config.env, bags=config.bags, seed=config.seed)
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     env.close()
     method = build_method(config, obs_dim, act_dim)
     template = method.create_agent(jax.random.PRNGKey(config.seed))
-    where = f"checkpoint of {directory}"
-    try:
-        agent = restore_pytree(template, state["agent"])
-        method.load_state_dict(state["method"])
-    except (KeyError, ValueError, TypeError) as e:
-        raise RlbrError(f"{where} does not match the run's {config.method} ({e})") from None
-    if "bag_rates" in state:
-        method.bag_rates.load_state_dict(state["bag_rates"])
+    agent = restore_models(template, method, state, f"checkpoint {directory / 'checkpoint'}")
     summary_file = directory / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
     return TrainedRun(directory=directory, config=config, env_step=int(meta["step"]),
                       finished=summary.get("status") == "finished", method=method, agent=agent)
 
-
-def _checkpoint_state(directory: Path) -> tuple[dict, dict]:
-    """checkpoint.load_state, read again once where a run still training replaced its
-    checkpoint between reading the metadata and the state file."""
-    try:
-        return checkpoint.load_state(directory)
-    except RlbrError:
-        if not checkpoint.exists(directory):
-            raise RlbrError(f"{directory} holds no checkpoint to load the policy from (a run "
-                            "killed before its first one, or results kept without it)") from None
-        return checkpoint.load_state(directory)
