@@ -42,6 +42,7 @@ from rlbr.bags import BagReward, parse_bag_reward
 from rlbr.buffer import ReplayBuffer
 from rlbr.methods import METHODS
 from rlbr.methods.diagnostics import complete_episodes, recovery
+from rlbr.offline.fit import bag_aggregates
 from rlbr.train import checkpoint
 from rlbr.train.config import TrainConfig, with_assignment
 
@@ -90,8 +91,8 @@ def linear_anchor(train: offline.LoggedData, terminated: bool = False,
 def aggregate_error(predicted: np.ndarray, test: offline.LoggedData,
                     bag_reward: BagReward) -> float:
     """The mean |agg_B(r̂) − R(B)| over `test`'s bags: the bag-sum error for any aggregate."""
-    return float(np.mean([abs(bag_reward.aggregate(predicted[b : e + 1]) - r) for b, e, r
-                          in zip(test.bag_start, test.bag_end, test.bag_reward)]))
+    per_bag = bag_aggregates(predicted, dataclasses.replace(test, aggregate=bag_reward))
+    return float(np.mean(np.abs(per_bag - test.bag_reward)))
 
 
 def train_model(name: str, config: TrainConfig, train: offline.LoggedData, steps: int,

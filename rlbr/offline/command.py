@@ -22,8 +22,8 @@ from rlbr.errors import RlbrError
 from rlbr.fileio import write_atomic
 from rlbr.methods.diagnostics import pearson
 from rlbr.offline.data import MINARI, LoggedData, load
-from rlbr.offline.fit import (Prediction, check_exact, check_offline, fit, from_run,
-                              offline_config, offline_methods)
+from rlbr.offline.fit import (Prediction, check_exact, check_offline, check_redistributes, fit,
+                              from_run, offline_config, offline_methods)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -59,9 +59,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="gradient steps (default 1000; 0 with --from-run)")
     p.add_argument("--seed", type=int, default=0, help="model, sampling and bag-cutting seed")
     p.add_argument("--exact-sum", action="store_true",
-                   help="project r̂ so that each bag's r̂ sums exactly to its reward: the "
-                        "least-squares (minimum-norm) correction onto all bag constraints, a "
-                        "per-bag shift when bags do not overlap")
+                   help="project r̂ so that each bag's aggregate of r̂ (its sum, under the "
+                        "default --bag-reward) is exactly its reward: the least-squares "
+                        "(minimum-norm) correction onto all bag constraints, a per-bag shift for "
+                        "sums when bags do not overlap; refused for max and min")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a method setting as in rlbr train, e.g. rbt.lr=1e-3 (repeatable)")
     return p
@@ -134,9 +135,10 @@ def _trained(opts):
     if opts.set:
         raise RlbrError(f"--set {opts.set[0]}: --from-run keeps the run's settings")
     run = load_run(opts.from_run)
-    if not run.method.redistributes:
-        raise RlbrError(f"--from-run: the run's method {run.method.name} learns no reward for "
-                        f"logged steps (rlbr redistribute applies {', '.join(offline_methods())})")
+    try:
+        check_redistributes(run.method)
+    except RlbrError as e:
+        raise RlbrError(f"--from-run: {e}") from None
     return run
 
 

@@ -53,7 +53,7 @@ class Prediction(NamedTuple):
     bag_sum_hat: np.ndarray
 
 
-def bag_sums(values: np.ndarray, data: LoggedData) -> np.ndarray:
+def bag_aggregates(values: np.ndarray, data: LoggedData) -> np.ndarray:
     """Each bag's aggregate (data.aggregate, the --bag-reward) of a per-step array: Σ_B under
     the default sum."""
     agg = data.aggregate
@@ -139,7 +139,7 @@ class Fitted:
         if exact:
             reward = exact_sum(reward, data)
         return Prediction(reward, None if std is None else np.asarray(std, np.float32),
-                          bag_sums(reward, data))
+                          bag_aggregates(reward, data))
 
 
 def offline_config():
@@ -176,6 +176,14 @@ def fit(method: str, data: LoggedData, *, steps: int = 1000, seed: int = 0,
     return model
 
 
+def check_redistributes(method: Method) -> None:
+    """Refuse a trained run's method that learns no reward for logged steps."""
+    if not method.redistributes:
+        raise RlbrError(f"the run's method {method.name} learns no reward for logged steps; "
+                        f"rlbr.offline applies {', '.join(offline_methods())}, or a method of "
+                        "your own that sets Method.redistributes")
+
+
 def from_run(run, data: LoggedData, *, steps: int = 0, seed: int = 0) -> Fitted:
     """The reward model of a training run (a run directory, or rlbr.load_run's TrainedRun), as
     its latest checkpoint holds it, set on `data`'s steps and bags; `steps` more gradient steps
@@ -188,10 +196,7 @@ def from_run(run, data: LoggedData, *, steps: int = 0, seed: int = 0) -> Fitted:
 
     run = run if isinstance(run, TrainedRun) else load_run(run)
     method = run.method
-    if not method.redistributes:
-        raise RlbrError(f"the run's method {method.name} learns no reward for logged steps; "
-                        f"rlbr.offline applies {', '.join(offline_methods())}, or a method of "
-                        "your own that sets Method.redistributes")
+    check_redistributes(method)
     sizes, ours = (data.obs.shape[1], data.actions.shape[1]), (method.obs_dim, method.act_dim)
     if sizes != ours:
         raise RlbrError(f"data: observations and actions of sizes {sizes}, but the run "
