@@ -10,8 +10,6 @@ import dataclasses
 import os
 import sys
 
-import numpy as np
-
 os.environ.setdefault("MUJOCO_GL", "egl")  # osmesa crashes `import mujoco` on some machines
 
 USAGE = """usage: rlbr COMMAND [options]
@@ -181,6 +179,8 @@ def cmd_eval(args: list[str]) -> int:
                                                   "pip install 'rlbr[video]')")
     a = p.parse_args(args)
     from pathlib import Path
+
+    import numpy as np
 
     from rlbr.errors import RlbrError
     from rlbr.train.rundir import device

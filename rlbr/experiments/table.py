@@ -16,6 +16,7 @@ Unfinished, failed and missing runs are counted in each cell and listed under th
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import io
@@ -178,12 +179,10 @@ def notes(table: Table) -> list[str]:
 def code_line(records: list[RunRecord]) -> str:
     """Which commits the finished runs were made at (spec.json's git_sha), most runs first: a
     table gathered over weeks of a campaign mixes code versions, and a reader should see it."""
-    counts: dict[str, int] = {}
-    for record in records:
-        if record.status == "finished" and not record.peer:
-            for sha in dict.fromkeys(record.code) or ("unknown",):
-                short = sha[:7] + ("-dirty" if sha.endswith("-dirty") else "")
-                counts[short] = counts.get(short, 0) + 1
+    counts = collections.Counter(
+        sha[:7] + ("-dirty" if sha.endswith("-dirty") else "")
+        for record in records if record.status == "finished" and not record.peer
+        for sha in dict.fromkeys(record.code) or ("unknown",))
     if not counts:
         return ""
     if list(counts) == ["unknown"]:
@@ -230,9 +229,7 @@ def status_lines(table: Table) -> list[str]:
         lines.append(f"{record.label} on {c['env']} {record.row[1]} seed {c['seed']}: {what} "
                      f"({os.path.relpath(record.dir)})")
     if len(missing) > LISTED_MISSING:
-        counts: dict[str, int] = {}
-        for record in missing:
-            counts[record.label] = counts.get(record.label, 0) + 1
+        counts = collections.Counter(record.label for record in missing)
         lines.append(f"{len(missing)} runs never started: "
                      + ", ".join(f"{label} {n}" for label, n in counts.items()))
     return lines
